@@ -1,0 +1,628 @@
+"""The case schema: pydantic v2 models of a TOML case (see docs/case-reference.md).
+
+Validation happens once, here, at the edge: ``load_case(path, overrides)`` returns a frozen
+:class:`Case` model, and that model (never a dict) travels inward. Every model forbids unknown keys,
+so a typo is an error named by its TOML path, never a silent default.
+
+Conventions (physics-notes.md): stresses are compression positive; the cell matrix h is upper
+triangular, so the controllable components are xx, yy, xy (2D) and xx, yy, zz, xy, xz, yz (3D); the
+strain rate of component kl is ``hdot_kl / h_ll``.
+
+Error paths are dotted and 0-based for lists, exactly as ``--set`` overrides spell them:
+``stages.1.control.xy.strain_rate`` is the xy strain rate of the second stage.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+# --------------------------------------------------------------------------- constants
+
+#: components of the upper-triangular cell matrix, per dimension, in the order used everywhere
+COMPONENTS = {2: ("xx", "yy", "xy"), 3: ("xx", "yy", "zz", "xy", "xz", "yz")}
+AXIS = {"x": 0, "y": 1, "z": 2}
+#: largest packing fraction the generator reaches reliably in seconds (random gas + overlap removal);
+#: beyond it the overlap removal slows down sharply as the random close packing (~0.84 in 2D) nears.
+MAX_GENERATED_PACKING_FRACTION = {2: 0.80, 3: 0.55}
+
+
+def component_index(name: str) -> tuple[int, int]:
+    """'xy' -> (0, 1): row and column of a cell-matrix component."""
+    return AXIS[name[0]], AXIS[name[1]]
+
+
+class CaseError(Exception):
+    """Bad input: carries every problem as (toml_path, message); the CLI prints them, exit 2."""
+
+    def __init__(self, problems: list[tuple[str, str]]):
+        self.problems = problems
+        super().__init__("\n".join(f"{p}: {m}" if p else m for p, m in problems))
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+UnitFloat = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+
+
+# --------------------------------------------------------------------------- [simulation]
+class Simulation(_Model):
+    """[simulation]: dimension, seed and the default time step."""
+
+    dimension: Literal[2, 3] = Field(2, description="2 (disks) or 3 (spheres)")
+    seed: Annotated[int, Field(ge=0)] = Field(1, description="all randomness comes from here")
+    dt: PositiveFloat = Field(description="time step [s] (a stage may override it)")
+
+    @field_validator("dimension")
+    @classmethod
+    def _only_2d_yet(cls, v):
+        if v == 3:
+            raise ValueError("dimension = 3 (spheres) is not available in this version; use 2 (disks)")
+        return v
+
+
+# --------------------------------------------------------------------------- [particles]
+class Mono(_Model):
+    distribution: Literal["mono"]
+    value: PositiveFloat
+
+
+class Uniform(_Model):
+    distribution: Literal["uniform"]
+    min: PositiveFloat
+    max: PositiveFloat
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.max < self.min:
+            raise ValueError(f"max ({self.max}) must be >= min ({self.min})")
+        return self
+
+
+class Bidisperse(_Model):
+    distribution: Literal["bidisperse"]
+    small: PositiveFloat
+    large: PositiveFloat
+    large_fraction: UnitFloat = Field(0.5, description="number fraction of large grains")
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.large < self.small:
+            raise ValueError(f"large ({self.large}) must be >= small ({self.small})")
+        return self
+
+
+class Lognormal(_Model):
+    distribution: Literal["lognormal"]
+    median: PositiveFloat
+    sigma: PositiveFloat = Field(description="standard deviation of ln(radius)")
+    min: PositiveFloat | None = None
+    max: PositiveFloat | None = None
+
+    @model_validator(mode="after")
+    def _bounds(self):
+        lo = self.min if self.min is not None else 0.0
+        hi = self.max if self.max is not None else math.inf
+        if hi <= lo:
+            raise ValueError(f"max ({hi}) must be > min ({lo})")
+        if not (lo <= self.median <= hi):
+            raise ValueError(f"median ({self.median}) must lie in [min, max] = [{lo}, {hi}]")
+        return self
+
+
+RadiusDistribution = Annotated[
+    Mono | Uniform | Bidisperse | Lognormal, Field(discriminator="distribution")
+]
+
+
+class Particles(_Model):
+    """[particles]: a generated sample (count, density, radius) or a saved state (from)."""
+
+    count: Annotated[int, Field(ge=2)] | None = None
+    density: PositiveFloat | None = Field(None, description="grain density [kg/m^3]")
+    radius: RadiusDistribution | None = None
+    velocity_rms: NonNegFloat = Field(
+        0.0, description="rms speed of random initial fluctuating velocities [m/s] (generated samples)"
+    )
+    from_: str | None = Field(None, alias="from", description="path of a cdsim checkpoint.h5 to start from")
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True, validate_default=True)
+
+    @model_validator(mode="after")
+    def _either_generated_or_loaded(self):
+        if self.from_ is None:
+            missing = [k for k in ("count", "density", "radius") if getattr(self, k) is None]
+            if missing:
+                raise ValueError(
+                    "a generated sample needs " + ", ".join(f"particles.{k}" for k in missing)
+                    + " (or give particles.from = '<run>/checkpoint.h5')"
+                )
+        else:
+            given = [k for k in ("count", "radius") if getattr(self, k) is not None]
+            if given:
+                raise ValueError(
+                    "particles.from takes count and radii from the saved state: remove "
+                    + ", ".join(f"particles.{k}" for k in given)
+                )
+            if self.velocity_rms:
+                raise ValueError("particles.velocity_rms applies to generated samples only, not with from")
+        return self
+
+
+# --------------------------------------------------------------------------- [contact]
+class Contact(_Model):
+    """[contact]: Coulomb friction and the restitution coefficients of the formal velocities (eqs. 4-5)."""
+
+    friction: NonNegFloat = Field(0.5, description="Coulomb coefficient mu")
+    restitution_normal: UnitFloat = Field(0.0, description="e_n, in [0, 1]")
+    restitution_tangential: UnitFloat = Field(0.0, description="e_t, in [0, 1]")
+
+
+# --------------------------------------------------------------------------- [cell]
+class Cell(_Model):
+    """[cell]: the initial cell and the fictive mass of its degrees of freedom."""
+
+    packing_fraction: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] | None = None
+    h: list[list[FiniteFloat]] | None = Field(None, description="initial cell matrix, columns = basis vectors")
+    mass: Literal["auto"] | PositiveFloat = Field("auto", description="m_h [kg], or 'auto'")
+    mass_scale: PositiveFloat = Field(1.0, description="multiplies the 'auto' cell mass")
+    max_strain_rate: Literal["auto"] | PositiveFloat = Field(
+        "auto", description="bound on |hdot_kl/h_ll| of stress-controlled components [1/s]"
+    )
+    remap: bool = Field(True, description="Lees-Edwards modular remap when a tilt passes 1/2")
+
+    @model_validator(mode="after")
+    def _checks(self):
+        if self.packing_fraction is not None and self.h is not None:
+            raise ValueError("give either cell.packing_fraction or cell.h, not both")
+        if self.mass != "auto" and self.mass_scale != 1.0:
+            raise ValueError("cell.mass_scale multiplies the 'auto' mass only; with a number, scale it yourself")
+        return self
+
+
+# --------------------------------------------------------------------------- [detection]
+class Detection(_Model):
+    """[detection]: Verlet list skin and the solver's alert distance."""
+
+    margin: Literal["auto"] | NonNegFloat = Field(
+        "auto", description="Verlet skin [m]; auto = 0.4 x mean radius"
+    )
+    alert: Literal["auto"] | NonNegFloat = Field(
+        "auto",
+        description="gap [m] below which a candidate pair enters the solver; auto adapts to the speeds",
+    )
+
+
+# --------------------------------------------------------------------------- [solver]
+class Solver(_Model):
+    """[solver]: nonlinear Gauss-Seidel settings."""
+
+    tolerance: PositiveFloat = Field(1.0e-4, description="epsilon_f of the stopping rule")
+    max_iterations: Annotated[int, Field(ge=1)] = 1000
+    min_iterations: Annotated[int, Field(ge=1)] = 2
+    criterion: Literal["quad", "max"] = Field(
+        "quad",
+        description="quad: rms impulse change / mean normal impulse; max: largest change / mean normal impulse",
+    )
+    relaxation: Annotated[float, Field(gt=0, lt=2)] = Field(1.0, description="over-relaxation factor")
+    overlap_tolerance: NonNegFloat = Field(
+        1.0e-4, description="overlap allowance, fraction of the mean diameter: deeper overlaps are pulled back"
+    )
+
+    @model_validator(mode="after")
+    def _iters(self):
+        if self.min_iterations > self.max_iterations:
+            raise ValueError("min_iterations must be <= max_iterations")
+        return self
+
+
+# --------------------------------------------------------------------------- [output]
+class Output(_Model):
+    """[output]: the run folder and the cadence of its files."""
+
+    directory: str | None = Field(None, description="run folder; default runs/<case file stem>")
+    snapshot_every: Annotated[int, Field(ge=0)] | None = Field(
+        None, description="steps between snapshots (0: first and last only)"
+    )
+    snapshot_every_strain: PositiveFloat | None = None
+    log_every: Annotated[int, Field(ge=1)] = 10
+    checkpoint_every: Annotated[int, Field(ge=0)] = Field(
+        1000, description="steps between checkpoints (0: at stage ends only)"
+    )
+    snapshot_contacts: bool = True
+
+    @model_validator(mode="after")
+    def _one_cadence(self):
+        if self.snapshot_every is not None and self.snapshot_every_strain is not None:
+            raise ValueError("give either snapshot_every or snapshot_every_strain, not both")
+        return self
+
+
+# --------------------------------------------------------------------------- [[stages]]
+class StressControl(_Model):
+    stress: FiniteFloat = Field(description="target Cauchy stress sigma_kl [Pa], compression positive")
+
+
+class StrainRateControl(_Model):
+    strain_rate: FiniteFloat = Field(description="hdot_kl / h_ll [1/s]")
+
+
+def _control_kind(val):
+    """Name the real problem (both kinds, none, unknown key) instead of pydantic's union trace."""
+    if isinstance(val, dict):
+        keys = set(val)
+        if {"stress", "strain_rate"} <= keys:
+            raise ValueError("gives both stress and strain_rate: exactly one is allowed")
+        if not keys:
+            raise ValueError("is empty: give stress = ... or strain_rate = ...")
+        bad = sorted(keys - {"stress", "strain_rate"})
+        if bad:
+            raise ValueError(f"unknown key(s) {', '.join(bad)}: use stress or strain_rate")
+    elif not isinstance(val, (StressControl, StrainRateControl)):
+        raise ValueError("must be a table: { stress = ... } or { strain_rate = ... }")
+    return val
+
+
+def _control_tag(val):
+    if isinstance(val, dict):
+        return "stress" if "stress" in val else "strain_rate"
+    return "stress" if isinstance(val, StressControl) else "strain_rate"
+
+
+ControlValue = Annotated[
+    Annotated[StressControl, Tag("stress")] | Annotated[StrainRateControl, Tag("strain_rate")],
+    Discriminator(_control_tag),
+    BeforeValidator(_control_kind),
+]
+
+
+class Until(_Model):
+    """until: the stage ends when any given condition holds (limits and targets alike)."""
+
+    time: PositiveFloat | None = None
+    steps: Annotated[int, Field(ge=1)] | None = None
+    strain_xx: FiniteFloat | None = None
+    strain_yy: FiniteFloat | None = None
+    strain_zz: FiniteFloat | None = None
+    strain_xy: FiniteFloat | None = None
+    strain_xz: FiniteFloat | None = None
+    strain_yz: FiniteFloat | None = None
+    equilibrium: bool = False
+    max_time: PositiveFloat | None = Field(None, description="safety limit [s]")
+    max_steps: Annotated[int, Field(ge=1)] | None = Field(None, description="safety limit [steps]")
+    on_limit: Literal["stop", "continue"] = Field(
+        "stop", description="what a reached safety limit does: stop the run (exit 3) or go on (exit 3 at the end)"
+    )
+    stress_tolerance: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.005, description="equilibrium: |sigma_kl - target| <= this x p_ref on every stress-controlled kl"
+    )
+    kinetic_tolerance: PositiveFloat = Field(
+        1.0e-7, description="equilibrium: kinetic energy per grain <= this x p_ref x <d>^dim"
+    )
+    hold_steps: Annotated[int, Field(ge=1)] = Field(50, description="equilibrium must hold this many steps")
+
+    def strains(self) -> dict[str, float]:
+        return {k[7:]: v for k, v in self.__dict__.items() if k.startswith("strain_") and v is not None}
+
+
+class Stage(_Model):
+    """One [[stages]] entry: controls per component, an end condition, optional overrides."""
+
+    name: str | None = None
+    dt: PositiveFloat | None = None
+    until: Until
+    control: dict[str, ControlValue]
+    snapshot_every: Annotated[int, Field(ge=0)] | None = None
+    snapshot_every_strain: PositiveFloat | None = None
+    log_every: Annotated[int, Field(ge=1)] | None = None
+
+
+# --------------------------------------------------------------------------- the case
+class Case(_Model):
+    """A whole case file."""
+
+    simulation: Simulation
+    particles: Particles
+    contact: Contact = Contact()
+    cell: Cell = Cell()
+    detection: Detection = Detection()
+    solver: Solver = Solver()
+    output: Output = Output()
+    stages: list[Stage] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _cross_checks(self):
+        problems: list[tuple[str, str]] = []
+        dim = self.simulation.dimension
+        comps = COMPONENTS[dim]
+        if self.particles.from_ is None and self.cell.packing_fraction is None and self.cell.h is None:
+            problems.append(("cell", "a generated sample needs cell.packing_fraction or cell.h"))
+        if self.particles.from_ is not None and (
+            self.cell.packing_fraction is not None or self.cell.h is not None
+        ):
+            problems.append(("cell", "particles.from takes the cell from the saved state: remove cell.h / "
+                             "cell.packing_fraction"))
+        if self.cell.h is not None:
+            problems += _check_h(self.cell.h, dim)
+        if self.cell.packing_fraction is not None:
+            lim = MAX_GENERATED_PACKING_FRACTION[dim]
+            if self.cell.packing_fraction > lim:
+                problems.append(("cell.packing_fraction",
+                                 f"{self.cell.packing_fraction} is not reachable by the generator "
+                                 f"(random gas + overlap removal) in {dim}D: at most {lim}; "
+                                 "compress the gas in a first stage instead"))
+        names = set()
+        for k, st in enumerate(self.stages):
+            where = f"stages.{k}"
+            if st.name is not None:
+                if st.name in names:
+                    problems.append((f"{where}.name", f"stage name '{st.name}' is used twice"))
+                names.add(st.name)
+            if st.snapshot_every is not None and st.snapshot_every_strain is not None:
+                problems.append((where, "give either snapshot_every or snapshot_every_strain, not both"))
+            for comp in st.control:
+                if comp not in comps:
+                    if len(comp) == 2 and comp[0] in AXIS and comp[1] in AXIS and AXIS[comp[0]] > AXIS[comp[1]]:
+                        problems.append((f"{where}.control.{comp}",
+                                         f"'{comp}' is a lower-triangular component; h is kept upper "
+                                         f"triangular (rigid rotation removed): control {comp[1] + comp[0]} "
+                                         "instead"))
+                    else:
+                        problems.append((f"{where}.control.{comp}",
+                                         f"unknown component '{comp}' in {dim}D: use {', '.join(comps)}"))
+            for comp in comps:
+                if comp not in st.control:
+                    problems.append((f"{where}.control.{comp}",
+                                     f"missing: every component ({', '.join(comps)}) needs stress = ... or "
+                                     "strain_rate = ... (no silent default)"))
+            for comp, c in st.control.items():
+                if isinstance(c, StressControl) and comp[0] == comp[1] and c.stress < 0:
+                    problems.append((f"{where}.control.{comp}.stress",
+                                     f"{c.stress} < 0: cohesionless rigid grains cannot carry a tensile "
+                                     "normal stress (compression is positive)"))
+            problems += _check_until(st, where, comps)
+        if problems:
+            raise CaseError(problems)
+        return self
+
+    # ---- convenience used by the layers above
+    @property
+    def dim(self) -> int:
+        return self.simulation.dimension
+
+    def stage_name(self, k: int) -> str:
+        return self.stages[k].name or f"stage{k}"
+
+
+def _check_h(h, dim) -> list[tuple[str, str]]:
+    if len(h) != dim or any(len(row) != dim for row in h):
+        return [("cell.h", f"must be a {dim}x{dim} matrix (rows), e.g. [[Lx, 0.0], [0.0, Ly]]")]
+    probs = []
+    for r in range(dim):
+        for c in range(r):
+            if h[r][c] != 0.0:
+                probs.append(("cell.h", f"h[{r}][{c}] = {h[r][c]}: h must be upper triangular (columns are "
+                                         "the basis vectors; rigid rotation is removed)"))
+    for r in range(dim):
+        if h[r][r] <= 0:
+            probs.append(("cell.h", f"diagonal h[{r}][{r}] = {h[r][r]} must be > 0"))
+    return probs
+
+
+def _check_until(st: Stage, where: str, comps) -> list[tuple[str, str]]:
+    u = st.until
+    probs = []
+    strains = u.strains()
+    conds = [u.time, u.steps, u.max_time, u.max_steps]
+    if not (any(c is not None for c in conds) or strains or u.equilibrium):
+        return [(f"{where}.until", "no end condition: give time, steps, strain_<kl>, or equilibrium "
+                                   "(with max_time or max_steps)")]
+    needs_limit = []
+    if u.equilibrium:
+        needs_limit.append("equilibrium")
+    for comp, target in strains.items():
+        if comp not in comps:
+            probs.append((f"{where}.until.strain_{comp}", f"no component {comp} in this dimension"))
+            continue
+        ctrl = st.control.get(comp)
+        if isinstance(ctrl, StrainRateControl):
+            rate = ctrl.strain_rate
+            diag = comp[0] == comp[1]
+            if target == 0:
+                probs.append((f"{where}.until.strain_{comp}", "a target strain of 0 is reached at once"))
+            elif rate == 0 or (rate > 0) != (target > 0):
+                probs.append((f"{where}.until.strain_{comp}",
+                              f"never reached: control.{comp}.strain_rate = {rate} drives the strain "
+                              f"{'away from' if rate else 'nowhere near'} {target}"))
+            elif diag and target <= -1:
+                probs.append((f"{where}.until.strain_{comp}",
+                              f"{target} <= -1 is unreachable (the cell length would vanish)"))
+        else:
+            needs_limit.append(f"strain_{comp} (stress-controlled)")
+    hard_limit = any(c is not None for c in (u.time, u.steps, u.max_time, u.max_steps))
+    reachable_strain = any(
+        isinstance(st.control.get(c), StrainRateControl) for c in strains
+    )
+    if needs_limit and not hard_limit and not reachable_strain:
+        probs.append((f"{where}.until",
+                      f"{', '.join(needs_limit)} might never be reached: add a safety limit max_time = ... "
+                      "or max_steps = ..."))
+    return probs
+
+
+# --------------------------------------------------------------------------- loading
+def _loc(loc: tuple) -> str:
+    parts = []
+    # drop the tag that a discriminated union inserts (control.xy.stress.stress -> control.xy.stress)
+    loc = tuple(p for k, p in enumerate(loc)
+                if not (p in ("stress", "strain_rate") and k + 1 < len(loc) and loc[k + 1] == p))
+    for p in loc:
+        if isinstance(p, int):
+            parts.append(str(p))
+        elif p in ("StressControl", "StrainRateControl", "function-after[_order(), Uniform]"):
+            continue
+        elif isinstance(p, str) and (p.startswith("function-") or p in ("mono", "uniform", "bidisperse",
+                                                                          "lognormal", "literal['auto']",
+                                                                          "float", "int", "str", "bool",
+                                                                          "constrained-float")):
+            continue
+        else:
+            parts.append("from" if p == "from_" else str(p))
+    return ".".join(parts)
+
+
+def _pydantic_problems(err: ValidationError) -> list[tuple[str, str]]:
+    problems = []
+    seen = set()
+    for e in err.errors(include_url=False):
+        loc = _loc(e["loc"])
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (typo?): not part of the case schema"
+        elif e["type"] == "missing":
+            msg = "required key is missing"
+        elif msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        ctx = e.get("ctx") or {}
+        if "error" in ctx and isinstance(ctx["error"], CaseError):
+            for p in ctx["error"].problems:
+                if p not in seen:
+                    seen.add(p)
+                    problems.append(p)
+            continue
+        if e["type"] in ("literal_error",) and "auto" in msg:
+            msg = "must be 'auto' or a positive number"
+        key = (loc, msg)
+        if key not in seen:
+            seen.add(key)
+            problems.append(key)
+    # a union of 'auto' and a number reports two errors for one value: keep the clearer one
+    by_loc: dict[str, list[str]] = {}
+    for loc, msg in problems:
+        by_loc.setdefault(loc, []).append(msg)
+    out = []
+    for loc, msgs in by_loc.items():
+        if any("'auto' or a positive number" in m for m in msgs):
+            out.append((loc, "must be 'auto' or a positive number"))
+        else:
+            out.extend((loc, m) for m in msgs)
+    return out
+
+
+def parse_toml_text(text: str, source: str = "<case>") -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise CaseError([("", f"{source}: TOML syntax error: {e}")]) from None
+
+
+def read_case_dict(path: str | os.PathLike) -> dict:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CaseError([("", f"case file not found: {p}")]) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise CaseError([("", f"cannot read case file {p}: {e}")]) from None
+    return parse_toml_text(text, str(p))
+
+
+def case_from_dict(data: dict) -> Case:
+    try:
+        return Case.model_validate(data)
+    except ValidationError as e:
+        raise CaseError(_pydantic_problems(e)) from None
+    except CaseError:
+        raise
+
+
+def load_case(path: str | os.PathLike, overrides: list[str] | None = None) -> Case:
+    """Read, override (``key.path=value`` strings, values parsed as TOML) and validate a case."""
+    data = read_case_dict(path)
+    if overrides:
+        apply_overrides(data, overrides)
+    case = case_from_dict(data)
+    return case
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """Apply ``a.b.0.c=value`` overrides in place; the value is parsed as a TOML value."""
+    problems = []
+    for ov in overrides:
+        if "=" not in ov:
+            problems.append((ov, "an override is key.path=value (value in TOML syntax)"))
+            continue
+        key, raw = ov.split("=", 1)
+        key = key.strip()
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            # a bare word is taken as a string (--set output.directory=runs/a)
+            value = raw.strip()
+        parts = key.split(".")
+        node: Any = data
+        try:
+            for part in parts[:-1]:
+                if isinstance(node, list):
+                    node = node[int(part)]
+                else:
+                    if part not in node:
+                        node[part] = {}
+                    node = node[part]
+            last = parts[-1]
+            if isinstance(node, list):
+                node[int(last)] = value
+            elif isinstance(node, dict):
+                node[last] = value
+            else:
+                raise TypeError
+        except (ValueError, IndexError, TypeError, KeyError):
+            problems.append((key, f"--set {ov}: no such place in the case (lists are 0-based: stages.0...)"))
+    if problems:
+        raise CaseError(problems)
+    return data
+
+
+def resolved_dict(case: Case) -> dict:
+    """The case with every default made explicit, ready for tomli-w (no None: TOML has no null)."""
+    return _drop_none(case.model_dump(mode="json", by_alias=True))
+
+
+def _drop_none(x):
+    if isinstance(x, dict):
+        return {k: _drop_none(v) for k, v in x.items() if v is not None}
+    if isinstance(x, list):
+        return [_drop_none(v) for v in x]
+    return x
+
+
+def dump_resolved(case: Case, path: str | os.PathLike, header: str = "") -> None:
+    import tomli_w
+
+    text = tomli_w.dumps(resolved_dict(case))
+    Path(path).write_text(header + text, encoding="utf-8")

@@ -1,0 +1,122 @@
+"""The initial state of a run: a generated gas, or a saved state (``particles.from``).
+
+Also the feasibility checks that need the sample itself (``cdsim validate`` runs them): the cell must be
+at least two largest diameters plus the search margin wide in every direction, and a ``from`` file must
+be a readable cdsim state of the same dimension.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from cdsim.config import Case
+from cdsim.control import auto_cell_mass
+from cdsim.detect import min_width_required
+from cdsim.generate import cell_for_packing_fraction, generate_sample, perpendicular_widths, sample_radii
+from cdsim.io.checkpoint import NotAStateError, load_state
+from cdsim.state import Energy, PairList, SimState, grain_mass_inertia
+from cdsim.step import AUTO_MARGIN
+
+
+def resolve_from_path(case: Case, base_dir: Path | None) -> Path:
+    p = Path(case.particles.from_)
+    if not p.is_absolute() and base_dir is not None and not p.exists():
+        alt = base_dir / p
+        if alt.exists():
+            return alt
+    return p
+
+
+def margin_for(case: Case, radius: np.ndarray) -> float:
+    m = case.detection.margin
+    return AUTO_MARGIN * float(radius.mean()) if m == "auto" else float(m)
+
+
+def feasibility_problems(case: Case, base_dir: Path | None = None) -> list[tuple[str, str]]:
+    """Checks that need the sample (radii and cell) rather than the schema alone."""
+    problems = []
+    dim = case.dim
+    if case.particles.from_ is not None:
+        path = resolve_from_path(case, base_dir)
+        try:
+            st, _ = load_state(path)
+        except NotAStateError as e:
+            return [("particles.from", str(e))]
+        if st.dim != dim:
+            return [("particles.from", f"{path} holds a {st.dim}D state but simulation.dimension = {dim}")]
+        radius, h = st.radius, st.h
+        where = "particles.from"
+    else:
+        rng = np.random.default_rng(case.simulation.seed)
+        radius = sample_radii(case.particles.radius, case.particles.count, rng)
+        if case.cell.h is not None:
+            h = np.array(case.cell.h, float)
+            where = "cell.h"
+        else:
+            h = cell_for_packing_fraction(radius, dim, case.cell.packing_fraction)
+            where = "cell.packing_fraction"
+        vol = float(np.sum(np.pi * radius ** 2 if dim == 2 else 4 / 3 * np.pi * radius ** 3))
+        phi = vol / float(np.linalg.det(h))
+        from cdsim.config import MAX_GENERATED_PACKING_FRACTION
+
+        if phi > MAX_GENERATED_PACKING_FRACTION[dim]:
+            problems.append((where, f"the grains fill {phi:.3f} of the cell: not reachable by the generator "
+                                    f"(at most {MAX_GENERATED_PACKING_FRACTION[dim]} in {dim}D)"))
+    margin = margin_for(case, radius)
+    if case.detection.alert != "auto" and case.detection.alert >= margin:
+        problems.append(("detection.alert", f"{case.detection.alert} must be smaller than the margin {margin:.4g}"))
+    need = min_width_required(radius, margin)
+    w = float(perpendicular_widths(h).min())
+    if w < need:
+        problems.append((where, f"the cell is {w:.4g} wide but must be at least {need:.4g} (two largest "
+                                f"diameters {4 * radius.max():.4g} + search margin {margin:.4g}): use more "
+                                "grains or a larger cell"))
+    return problems
+
+
+def initial_state(case: Case, base_dir: Path | None = None) -> SimState:
+    dim = case.dim
+    if case.particles.from_ is not None:
+        st, _ = load_state(resolve_from_path(case, base_dir))
+        if case.particles.density is not None:
+            st.mass, st.inertia = grain_mass_inertia(st.radius, case.particles.density, dim)
+        # a new case starts its clocks, strains and budgets at this state; velocities, contacts and
+        # their impulses (the warm start) are kept
+        st.T_acc = np.eye(dim, dtype=np.int64)
+        st.h0_run = st.h.copy()
+        st.h0_stage = st.h.copy()
+        st.step = 0
+        st.time = 0.0
+        st.stage = 0
+        st.stage_step = 0
+        st.stage_time = 0.0
+        st.n_remaps = 0
+        st.n_rebuilds = 0
+        st.eq_hold = 0
+        st.energy_run = Energy()
+        st.energy_stage = Energy()
+    else:
+        radius, h, s = generate_sample(case.particles.radius, case.particles.count, dim, case.simulation.seed,
+                                       packing_fraction=case.cell.packing_fraction,
+                                       h=None if case.cell.h is None else np.array(case.cell.h, float))
+        n = radius.shape[0]
+        mass, inertia = grain_mass_inertia(radius, case.particles.density, dim)
+        v = np.zeros((n, dim))
+        if case.particles.velocity_rms > 0:
+            # a separate stream, so that the sample does not depend on whether velocities are drawn
+            rng = np.random.default_rng([case.simulation.seed, 1])
+            v = rng.standard_normal((n, dim))
+            v -= (mass[:, None] * v).sum(0) / mass.sum()
+            v *= case.particles.velocity_rms / np.sqrt(np.mean(np.sum(v * v, axis=1)))
+        w = np.zeros(n) if dim == 2 else np.zeros((n, 3))
+        st = SimState(
+            dim=dim, s=s, v=v, w=w, radius=radius, mass=mass, inertia=inertia, ids=np.arange(n, dtype=np.int64),
+            image=np.zeros((n, dim), np.int64), disp=np.zeros((n, dim)), h=h.copy(), hdot=np.zeros((dim, dim)),
+            T_acc=np.eye(dim, dtype=np.int64), h0_run=h.copy(), h0_stage=h.copy(), h_ref=h.copy(),
+            pairs=PairList.empty(dim, 16),
+        )
+    st.cell_mass = (auto_cell_mass(st.mass, st.radius, st.h) * case.cell.mass_scale
+                    if case.cell.mass == "auto" else float(case.cell.mass))
+    return st

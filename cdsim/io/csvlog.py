@@ -1,0 +1,65 @@
+"""log.csv: one row per log interval over all stages, fixed columns, flushed row by row.
+
+Each row is written with a single write() and flushed, so a killed run leaves every earlier row intact
+(the OS keeps what was written even if the process dies). On resume the rows after the checkpoint's
+step are dropped, so the log of a resumed run is the log of the uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from pathlib import Path
+
+
+def _fmt(x) -> str:
+    if isinstance(x, bool):
+        return "1" if x else "0"
+    if isinstance(x, float):
+        if math.isnan(x) or math.isinf(x):
+            return repr(x)
+        return repr(x)  # shortest round-trip repr: bitwise reproducible text
+    return str(x)
+
+
+class CsvLog:
+    def __init__(self, path: str | os.PathLike, columns: list[str], resume_after_step: int | None = None):
+        self.path = Path(path)
+        self.columns = list(columns)
+        if resume_after_step is not None and self.path.exists():
+            kept = []
+            with open(self.path, newline="", encoding="utf-8") as f:
+                reader = csv.reader(f)
+                header = next(reader, None)
+                if header != self.columns:
+                    raise ValueError(f"{self.path}: columns differ from this run's; cannot resume into it")
+                for row in reader:
+                    if row and int(row[0]) <= resume_after_step:
+                        kept.append(row)
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            with open(tmp, "w", newline="", encoding="utf-8") as f:
+                w = csv.writer(f, lineterminator="\n")
+                w.writerow(self.columns)
+                w.writerows(kept)
+            os.replace(tmp, self.path)
+            self._f = open(self.path, "a", encoding="utf-8", newline="")
+        else:
+            self._f = open(self.path, "w", encoding="utf-8", newline="")
+            self._write_line(self.columns)
+
+    def _write_line(self, values) -> None:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow(values)
+        self._f.write(buf.getvalue())
+        self._f.flush()
+
+    def write(self, row: dict) -> None:
+        self._write_line([_fmt(row.get(c, "")) for c in self.columns])
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._f.close()

@@ -1,0 +1,574 @@
+"""The run loop: stages, end conditions, log / snapshot / checkpoint triggers, signals, exit codes.
+
+No numerics here: one call to ``Stepper.step`` per time step, the rest is bookkeeping on its report.
+
+Exit codes (documented in the README):
+  0    every stage ended by its own condition
+  1    run failure (divergence guard, the cell shrank below the minimum width, an I/O error)
+  2    bad input (case file, overrides, output folder that exists without --overwrite)
+  3    a stage reached its safety limit (max_time / max_steps) before its condition
+  130  interrupted by SIGINT (Ctrl-C), 143 by SIGTERM: clean stop after the current step, checkpoint written
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cdsim import __version__
+from cdsim.cell import deformation_gradient, strain_components, stress_invariants, unremapped
+from cdsim.config import COMPONENTS, Case, component_index, dump_resolved
+from cdsim.control import CellControl, auto_max_strain_rate
+from cdsim.detect import CellTooSmallError
+from cdsim.initial import initial_state
+from cdsim.io.checkpoint import save_state
+from cdsim.io.csvlog import CsvLog
+from cdsim.state import Energy, SimState
+from cdsim.step import Stepper, StepReport
+
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_LIMIT = 0, 1, 2, 3
+EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
+RUN_FILES = ("case.toml", "log.csv", "snapshots.h5", "snapshots.xdmf", "checkpoint.h5", "summary.json")
+
+
+class RunInputError(Exception):
+    """Bad input found when starting a run (exit code 2)."""
+
+
+class RunFailure(Exception):
+    """The run cannot go on (exit code 1); the message names the step, the quantity and the likely cause."""
+
+
+def log_columns(dim: int) -> list[str]:
+    comps = list(COMPONENTS[dim])
+    cols = ["step", "time", "stage", "stage_index"]
+    cols += [f"strain_{c}" for c in comps] + ["volumetric_strain"]
+    cols += [f"stage_strain_{c}" for c in comps] + ["stage_volumetric_strain"]
+    cols += [f"stress_{c}" for c in comps] + ["p", "q", "q_over_p"]
+    cols += ["packing_fraction", "coordination", "n_contacts", "n_active", "n_sliding", "iterations",
+             "converged", "unconverged_steps", "residual", "residual_max", "max_overlap", "kinetic_energy",
+             "cell_kinetic_energy"]
+    cols += [f"h_{c}" for c in comps] + [f"strain_rate_{c}" for c in comps]
+    cols += ["rate_limited", "remaps", "rebuilds", "work_stress", "work_strain", "dissipation_friction",
+             "dissipation_inelastic", "dissipation_cell", "wall_time", "event"]
+    return cols
+
+
+@dataclass
+class StageResult:
+    index: int
+    name: str
+    steps: int = 0
+    time: float = 0.0
+    end_reason: str = ""
+    strain: dict = field(default_factory=dict)
+
+
+@dataclass
+class RunResult:
+    exit_code: int
+    status: str
+    message: str
+    out_dir: Path
+    summary: dict
+
+
+class _Signals:
+    """Turns SIGINT/SIGTERM into a flag checked after every step (clean stop, files closed)."""
+
+    def __init__(self):
+        self.received = None
+        self._old = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handler)
+            except ValueError:  # not in the main thread (e.g. a worker thread): no handlers
+                pass
+        return self
+
+    def _handler(self, signum, frame):
+        self.received = signum
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def prepare_run_dir(out_dir: Path, overwrite: bool) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise RunInputError(f"output directory {out_dir} exists and is not a folder")
+    if out_dir.exists():
+        ours = [f for f in RUN_FILES if (out_dir / f).exists()] + (
+            ["snapshots.d"] if (out_dir / "snapshots.d").exists() else [])
+        if ours and not overwrite:
+            raise RunInputError(f"output directory {out_dir} already holds a run ({', '.join(ours)}): "
+                                "choose another with -o, or pass --overwrite")
+        if overwrite:
+            import shutil
+
+            for f in RUN_FILES:
+                (out_dir / f).unlink(missing_ok=True)
+            shutil.rmtree(out_dir / "snapshots.d", ignore_errors=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".cdsim_write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise RunInputError(f"output directory {out_dir} cannot be written: {e.strerror or e}") from None
+
+
+class Run:
+    """One run of a case into a run folder (``run_case`` is the function to call)."""
+
+    def __init__(self, case: Case, out_dir: Path, *, quiet: bool = True, case_source: str = "",
+                 base_dir: Path | None = None, progress: bool = False, resume_state: SimState | None = None):
+        self.case = case
+        self.out = Path(out_dir)
+        self.quiet = quiet
+        self.progress = progress
+        self.case_source = case_source
+        self.base_dir = base_dir
+        self.dim = case.dim
+        self.resume_state = resume_state
+        self.stage_results: list[StageResult] = []
+        self.t_start = time.perf_counter()
+        self.jit_s = 0.0
+        self.events: list[str] = []
+        self.last_report: StepReport | None = None
+        self.unconverged = 0
+
+    # ------------------------------------------------------------------ helpers
+    def _strain(self, st: SimState, ref: np.ndarray) -> dict:
+        return strain_components(deformation_gradient(st.h, st.T_acc, ref))
+
+    def _row(self, st: SimState, rep: StepReport, event: str) -> dict:
+        c = self.case
+        comps = COMPONENTS[self.dim]
+        sym = 0.5 * (rep.sigma + rep.sigma.T)
+        p, q = stress_invariants(rep.sigma)
+        e_run = self._strain(st, st.h0_run)
+        e_stage = self._strain(st, st.h0_stage)
+        row = {"step": st.step, "time": st.time, "stage": c.stage_name(st.stage), "stage_index": st.stage}
+        for comp in comps:
+            k, l = component_index(comp)
+            row[f"strain_{comp}"] = e_run[comp]
+            row[f"stage_strain_{comp}"] = e_stage[comp]
+            row[f"stress_{comp}"] = float(sym[k, l])
+            row[f"h_{comp}"] = float(st.h[k, l])
+            row[f"strain_rate_{comp}"] = float(st.hdot[k, l] / st.h[l, l])
+        row["volumetric_strain"] = e_run["vol"]
+        row["stage_volumetric_strain"] = e_stage["vol"]
+        row.update(p=p, q=q, q_over_p=q / p if p != 0 else float("nan"),
+                   packing_fraction=self.stepper.packing_fraction(st), coordination=rep.coordination,
+                   n_contacts=rep.n_contacts, n_active=rep.n_active, n_sliding=rep.n_sliding,
+                   iterations=rep.iterations, converged=rep.converged, unconverged_steps=self.unconverged,
+                   residual=rep.residual, residual_max=rep.residual_max, max_overlap=rep.max_overlap,
+                   kinetic_energy=rep.kinetic_energy, cell_kinetic_energy=rep.cell_kinetic_energy,
+                   rate_limited=rep.rate_limited, remaps=st.n_remaps, rebuilds=st.n_rebuilds,
+                   wall_time=time.perf_counter() - self.t_start, event=event)
+        row.update(st.energy_stage.as_dict())
+        return row
+
+    def _snapshot(self, st: SimState, stage_index: int) -> None:
+        if self.snaps is None:
+            return
+        h = st.h
+        pos = st.s @ h.T
+        pairs = st.pairs
+        n = pairs.n
+        dt = st.dt_prev if st.dt_prev > 0 else self.case.simulation.dt
+        if self.case.output.snapshot_contacts and n:
+            sel = np.nonzero(pairs.Pn[:n] > 0.0)[0]
+        else:
+            sel = np.zeros(0, np.int64)
+        pi = pairs.pi[sel].astype(np.int64)
+        pj = pairs.pj[sel].astype(np.int64)
+        ds = st.s[pj] + pairs.shift[sel] - st.s[pi]
+        a = pos[pi]
+        b = a + ds @ h.T
+        self.snaps.write(step=st.step, time=st.time, stage=stage_index, positions=pos, radius=st.radius,
+                         velocity=st.v, angular_velocity=st.w, ids=st.ids, contact_a=a, contact_b=b,
+                         normal_force=pairs.Pn[sel] / dt, tangential_force=pairs.Pt[sel] / dt,
+                         particle_i=st.ids[pi], particle_j=st.ids[pj], h=h)
+
+    def _checkpoint(self, st: SimState) -> None:
+        save_state(st, self.out / "checkpoint.h5", case_toml=self.case_toml)
+
+    def _guard(self, st: SimState, rep: StepReport) -> None:
+        rmin = float(st.radius.min())
+        bad = None
+        if not np.all(np.isfinite(rep.sigma)) or not math.isfinite(rep.kinetic_energy):
+            bad = ("stress / kinetic energy", "NaN or Inf", "a singular configuration or an overflow; "
+                   "check the masses and dt")
+        elif not np.all(np.isfinite(st.h)) or np.linalg.det(st.h) <= 0:
+            bad = ("cell matrix h", "non-finite or collapsed", "cell.mass too small or a tensile target")
+        elif rep.max_overlap > 0.5 * rmin:
+            bad = ("max_overlap", f"{rep.max_overlap:.3g} m > half the smallest radius",
+                   "dt too large for the speeds (contacts missed), or max_iterations too low")
+        if bad:
+            raise RunFailure(f"step {st.step} (t = {st.time:.6g} s, stage '{self.case.stage_name(st.stage)}'): "
+                             f"{bad[0]} is {bad[1]}; likely cause: {bad[2]}. The last checkpoint "
+                             f"(checkpoint.h5) holds the last good state.")
+
+    # ------------------------------------------------------------------ the loop
+    def execute(self) -> RunResult:
+        case = self.case
+        dim = self.dim
+        out = self.out
+        resuming = self.resume_state is not None
+        if not resuming:
+            header = (f"# resolved by cdsim {__version__} from {self.case_source or '<memory>'}: "
+                      "every default made explicit\n")
+            dump_resolved(case, out / "case.toml", header)
+        self.case_toml = (out / "case.toml").read_text(encoding="utf-8")
+        st = self.resume_state if resuming else initial_state(case, self.base_dir)
+        from cdsim.warmup import warmup
+
+        self.jit_s = warmup(dim)
+        self.t_sim = time.perf_counter()
+        self.stepper = Stepper(case, st)
+        resume_after = st.step if resuming else None
+        self.log = CsvLog(out / "log.csv", log_columns(dim), resume_after_step=resume_after)
+        from cdsim.io.snapshots import SnapshotWriter
+
+        self.snaps = SnapshotWriter(out, dim, resume_after_step=resume_after)
+        status, code, message = "completed", EXIT_OK, ""
+        progress = _Progress(self) if self.progress else None
+        try:
+            with _Signals() as sig:
+                if not resuming:
+                    self._snapshot(st, 0)
+                    st.ke_run0 = 0.0
+                code, status, message = self._stages(st, sig, progress)
+        except (RunFailure, CellTooSmallError) as e:
+            status, code, message = "failed", EXIT_FAILURE, str(e)
+        finally:
+            if progress:
+                progress.close()
+            self.log.close()
+            self.snaps.close()
+        summary = self._summary(st, status, code, message)
+        _write_json_atomic(out / "summary.json", summary)
+        return RunResult(code, status, message, out, summary)
+
+    def _stages(self, st: SimState, sig: _Signals, progress) -> tuple[int, str, str]:
+        case = self.case
+        dim = self.dim
+        code, status, message = EXIT_OK, "completed", ""
+        limit_hit = []
+        for k in range(st.stage, len(case.stages)):
+            stage = case.stages[k]
+            dt = stage.dt or case.simulation.dt
+            max_rate = (auto_max_strain_rate(st.radius, dt) if case.cell.max_strain_rate == "auto"
+                        else float(case.cell.max_strain_rate))
+            control = CellControl.from_stage(stage, dim, st.cell_mass, max_rate)
+            self.stepper.set_stage(control, dt)
+            if st.stage != k or st.stage_step == 0:
+                st.stage = k
+                st.stage_step = 0
+                st.stage_time = 0.0
+                st.h0_stage = unremapped(st.h, st.T_acc)
+                st.energy_stage = Energy()
+                st.eq_hold = 0
+                self._stage_ke0(st, control)
+            res = StageResult(k, case.stage_name(k))
+            log_every = stage.log_every or case.output.log_every
+            snap_every = stage.snapshot_every if stage.snapshot_every is not None else case.output.snapshot_every
+            snap_strain = (stage.snapshot_every_strain if stage.snapshot_every_strain is not None
+                           else case.output.snapshot_every_strain)
+            ck_every = case.output.checkpoint_every
+            u = stage.until
+            targets = u.strains()
+            pref = _pressure_scale(control)
+            last_snap_strain = self._strain(st, st.h0_stage)
+            reason = None
+            self.unconverged = 0
+            while reason is None:
+                rep = self.stepper.step(st)
+                self.last_report = rep
+                self._guard(st, rep)
+                if not rep.converged:
+                    self.unconverged += 1
+                events = []
+                if rep.remapped:
+                    events.append("remap")
+                if rep.rate_limited:
+                    events.append("rate_limited")
+                # --- end conditions
+                e_stage = self._strain(st, st.h0_stage)
+                if _equilibrium(rep, control, u, st, pref, self.stepper):
+                    st.eq_hold += 1
+                else:
+                    st.eq_hold = 0
+                eps = 1e-9 * dt
+                if u.time is not None and st.stage_time >= u.time - eps:
+                    reason = "time"
+                elif u.steps is not None and st.stage_step >= u.steps:
+                    reason = "steps"
+                elif any((e_stage[c] >= t) if t > 0 else (e_stage[c] <= t) for c, t in targets.items()):
+                    reason = "strain"
+                elif u.equilibrium and st.eq_hold >= u.hold_steps:
+                    reason = "equilibrium"
+                elif u.max_time is not None and st.stage_time >= u.max_time - eps:
+                    reason = "limit"
+                elif u.max_steps is not None and st.stage_step >= u.max_steps:
+                    reason = "limit"
+                if sig.received is not None:
+                    reason = reason or "interrupted"
+                if reason:
+                    events.append(f"stage_end:{reason}")
+                # --- output
+                if st.step % log_every == 0 or reason or events:
+                    self.log.write(self._row(st, rep, ";".join(events)))
+                    self.unconverged = 0
+                snap = reason is not None or (snap_every and st.step % snap_every == 0)
+                if snap_strain and not snap:
+                    if max(abs(e_stage[c] - last_snap_strain[c]) for c in COMPONENTS[dim]) >= snap_strain:
+                        snap = True
+                if snap:
+                    self._snapshot(st, k)
+                    last_snap_strain = e_stage
+                if ck_every and st.step % ck_every == 0 and not reason:
+                    self._checkpoint(st)
+                if progress:
+                    progress.update(st, rep, stage, e_stage)
+            res.steps = st.stage_step
+            res.time = st.stage_time
+            res.end_reason = reason
+            res.strain = self._strain(st, st.h0_stage)
+            self.stage_results.append(res)
+            if reason == "interrupted":
+                self._checkpoint(st)
+                signum = sig.received
+                return EXIT_SIGNAL.get(signum, 130), "interrupted", (
+                    f"stopped by signal {signal.Signals(signum).name} after step {st.step}; "
+                    "resume with: cdsim resume " + str(self.out))
+            if reason == "limit":
+                limit_hit.append(res.name)
+                self.events.append(f"stage '{res.name}' reached its safety limit at step {st.step}")
+                if u.on_limit == "stop":
+                    # the next stages would start from a state their author did not intend
+                    st.stage = k + 1
+                    st.stage_step = 0
+                    self._checkpoint(st)
+                    return EXIT_LIMIT, "limit_reached", (
+                        f"stage '{res.name}' reached its safety limit (max_time/max_steps) before "
+                        "its condition; later stages were not run (until.on_limit = 'stop')")
+            # next stage starts fresh from here; a checkpoint marks the boundary
+            st.stage = k + 1
+            st.stage_step = 0
+            self._checkpoint(st)
+        if limit_hit:
+            return EXIT_LIMIT, "limit_reached", (
+                "stage(s) " + ", ".join(f"'{n}'" for n in limit_hit) + " reached their safety limit")
+        return code, status, message
+
+    def _stage_ke0(self, st: SimState, control: CellControl) -> None:
+        K = np.zeros((self.dim, self.dim))
+        from cdsim.core.integrate import kinetic_sums
+
+        kt, kr, _, _ = kinetic_sums(st.v, st.w, st.mass, st.inertia, K)
+        st.ke_stage0 = float(kt + kr + control.cell_kinetic_energy(st.hdot))
+
+    def _summary(self, st: SimState, status: str, code: int, message: str) -> dict:
+        rep = self.last_report
+        now = time.perf_counter()
+        final = {}
+        if rep is not None:
+            sym = 0.5 * (rep.sigma + rep.sigma.T)
+            p, q = stress_invariants(rep.sigma)
+            final = {
+                "stress": {c: float(sym[component_index(c)]) for c in COMPONENTS[self.dim]},
+                "p": p, "q": q, "q_over_p": q / p if p else None,
+                "packing_fraction": self.stepper.packing_fraction(st), "coordination": rep.coordination,
+                "n_contacts": rep.n_contacts, "kinetic_energy": rep.kinetic_energy,
+                "max_overlap": rep.max_overlap, "iterations": rep.iterations, "residual": rep.residual,
+            }
+        final["h"] = st.h.tolist()
+        final["strain"] = self._strain(st, st.h0_run)
+        sim_s = now - getattr(self, "t_sim", now)
+        import h5py
+        import numba
+
+        return {
+            "schema": "cdsim-summary/1",
+            "cdsim_version": __version__,
+            "case": self.case_source,
+            "run_dir": str(self.out),
+            "status": status,
+            "exit_code": code,
+            "message": message,
+            "events": self.events,
+            "dimension": self.dim,
+            "n_particles": int(st.n),
+            "steps": int(st.step),
+            "time": float(st.time),
+            "cell_mass": float(st.cell_mass),
+            "remaps": int(st.n_remaps),
+            "rebuilds": int(st.n_rebuilds),
+            "stages": [r.__dict__ for r in self.stage_results],
+            "final": final,
+            "energy_run": st.energy_run.as_dict(),
+            "timings": {"jit_s": self.jit_s, "simulation_s": sim_s, "total_s": now - self.t_start,
+                        "steps_per_s": (st.step / sim_s) if sim_s > 0 else None},
+            "versions": {"python": platform.python_version(), "numpy": np.__version__,
+                         "numba": numba.__version__, "h5py": h5py.__version__},
+            "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+        }
+
+
+def _pressure_scale(control: CellControl) -> float:
+    diag = [control.target[k, l] for k, l in control.stress_comps if k == l]
+    if diag:
+        return float(max(np.mean(np.abs(diag)), 1e-300))
+    offd = [abs(control.target[k, l]) for k, l in control.stress_comps]
+    return float(max(offd)) if offd and max(offd) > 0 else 0.0
+
+
+def _equilibrium(rep: StepReport, control: CellControl, u, st: SimState, pref: float, stepper: Stepper) -> bool:
+    """Documented rule: every stress-controlled sigma_kl within stress_tolerance * p_ref of its target,
+    and translational kinetic energy per grain <= kinetic_tolerance * p_ref * <d>^dim (p_ref: mean diagonal
+    target, or the current mean stress when no diagonal component is stress-controlled). Rotation is left
+    out: a rattler keeps its spin forever in CD (no contact, no rolling resistance) without any bearing
+    on the mechanical equilibrium of the packing."""
+    p_ref = pref
+    if p_ref <= 0.0:
+        p_ref = abs(stress_invariants(rep.sigma)[0])
+        if p_ref <= 0.0:
+            return False
+    for k, l in control.stress_comps:
+        if abs(rep.sigma[k, l] - control.target[k, l]) > u.stress_tolerance * p_ref:
+            return False
+    dmean = 2.0 * float(st.radius.mean())
+    return rep.translational_energy / st.n <= u.kinetic_tolerance * p_ref * dmean ** st.dim
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+class _Progress:
+    """A rich progress bar (stderr) with the stage's progress and a few live values."""
+
+    def __init__(self, run: Run):
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.console = Console(stderr=True)
+        self.p = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+                          TimeElapsedColumn(), TextColumn("{task.fields[info]}"), console=self.console,
+                          transient=False, refresh_per_second=4)
+        self.p.start()
+        self.task = None
+        self.stage = None
+        self.last = 0.0
+
+    def update(self, st, rep, stage, e_stage):
+        now = time.perf_counter()
+        if self.stage != st.stage:
+            self.stage = st.stage
+            name = stage.name or f"stage{st.stage}"
+            self.task = self.p.add_task(f"{name:>12}", total=1.0, info="")
+            self.last = 0.0
+        if now - self.last < 0.25:
+            return
+        self.last = now
+        u = stage.until
+        fr = []
+        if u.time:
+            fr.append(st.stage_time / u.time)
+        if u.steps:
+            fr.append(st.stage_step / u.steps)
+        if u.max_time:
+            fr.append(st.stage_time / u.max_time)
+        if u.max_steps:
+            fr.append(st.stage_step / u.max_steps)
+        for c, t in u.strains().items():
+            fr.append(e_stage[c] / t)
+        frac = min(1.0, max(fr)) if fr else 0.0
+        p, q = stress_invariants(rep.sigma)
+        self.p.update(self.task, completed=frac,
+                      info=f"step {st.step}  p {p:.3g}  q/p {q / p if p else 0:.3f}  z {rep.coordination:.2f}  "
+                           f"it {rep.iterations}")
+
+    def close(self):
+        self.p.stop()
+
+
+def run_case(case: Case, out_dir: str | os.PathLike, *, overwrite: bool = False, quiet: bool = True,
+             case_source: str = "", base_dir: Path | None = None, progress: bool = False) -> RunResult:
+    """Run ``case`` into ``out_dir`` (created). Raises RunInputError for bad input (exit code 2)."""
+    out = Path(out_dir)
+    prepare_run_dir(out, overwrite)
+    return Run(case, out, quiet=quiet, case_source=case_source, base_dir=base_dir, progress=progress).execute()
+
+
+def resume_run(run_dir: str | os.PathLike, *, progress: bool = False) -> RunResult:
+    """Continue a run from its checkpoint.h5, with its own case.toml."""
+    from cdsim.config import CaseError, load_case
+    from cdsim.io.checkpoint import NotAStateError, load_state
+
+    out = Path(run_dir)
+    if not (out / "case.toml").exists():
+        raise RunInputError(f"{out} is not a run folder (no case.toml)")
+    try:
+        case = load_case(out / "case.toml")
+    except CaseError as e:
+        raise RunInputError(f"{out / 'case.toml'}: {e}") from None
+    try:
+        st, _ = load_state(out / "checkpoint.h5")
+    except NotAStateError as e:
+        raise RunInputError(f"cannot resume: {e}") from None
+    if st.stage >= len(case.stages):
+        raise RunInputError(f"{out}: the run already finished all its stages")
+    return Run(case, out, case_source=str(out / "case.toml"), progress=progress, resume_state=st).execute()
+
+
+def print_summary(result: RunResult, file=sys.stdout) -> None:
+    """The one-screen summary at the end of a run."""
+    s = result.summary
+    f = s.get("final", {})
+    t = s["timings"]
+    lines = [
+        f"cdsim {s['cdsim_version']}  {s['case']}  ->  {s['run_dir']}",
+        f"status: {s['status']} (exit {s['exit_code']})" + (f"  {s['message']}" if s["message"] else ""),
+        f"{s['n_particles']} grains, {s['dimension']}D, {s['steps']} steps, t = {s['time']:.6g} s, "
+        f"{s['remaps']} remaps, {s['rebuilds']} neighbour rebuilds",
+        "stages:",
+    ]
+    for r in s["stages"]:
+        strain = ", ".join(f"{k} {v:+.4f}" for k, v in r["strain"].items())
+        lines.append(f"  {r['index']} {r['name']:<14} {r['steps']:>8} steps  t {r['time']:.5g} s  "
+                     f"end: {r['end_reason']:<12} strain: {strain}")
+    if "p" in f:
+        st = ", ".join(f"{k} {v:.5g}" for k, v in f["stress"].items())
+        qp = f["q_over_p"]
+        lines.append(f"final: stress [{st}]  p {f['p']:.5g}  q/p {qp if qp is None else round(qp, 4)}")
+        lines.append(f"       packing fraction {f['packing_fraction']:.4f}  coordination {f['coordination']:.3f}  "
+                     f"contacts {f['n_contacts']}  max overlap {f['max_overlap']:.3g} m  "
+                     f"last iterations {f['iterations']}")
+    lines.append(f"time: JIT/cache {t['jit_s']:.2f} s, simulation {t['simulation_s']:.2f} s "
+                 f"({t['steps_per_s'] or 0:.1f} steps/s), total {t['total_s']:.2f} s")
+    print("\n".join(lines), file=file)

@@ -1,0 +1,128 @@
+"""The simulation state: plain numpy arrays in dataclasses (kernels receive the arrays, never these).
+
+Every field needed to continue a run bit for bit is here, so that a checkpoint is a dump of this
+object (cdsim/io/checkpoint.py) and a resumed run equals the uninterrupted one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class PairList:
+    """Verlet list of candidate pairs (gap < margin at the last rebuild) with their warm-start impulses.
+
+    pi, pj   (cap,) int32   particle indices, pi < pj
+    shift    (cap, d) int32 image shift n of j: l = h (s_j + n - s_i)
+    Pn, Pt   (cap,) float64 impulses [N s] of the last step in which the pair was active (else 0);
+             Pt is (cap, d-1) in 3D
+    n        number of valid rows
+    margin   the skin used at the last rebuild [m]
+    """
+
+    pi: np.ndarray
+    pj: np.ndarray
+    shift: np.ndarray
+    Pn: np.ndarray
+    Pt: np.ndarray
+    n: int = 0
+    margin: float = 0.0
+
+    @classmethod
+    def empty(cls, dim: int, capacity: int) -> PairList:
+        cap = max(int(capacity), 16)
+        pt_shape = (cap,) if dim == 2 else (cap, dim - 1)
+        return cls(np.zeros(cap, np.int32), np.zeros(cap, np.int32), np.zeros((cap, dim), np.int32),
+                   np.zeros(cap), np.zeros(pt_shape))
+
+
+@dataclass
+class Energy:
+    """Energy bookkeeping, cumulative [J] (per unit thickness in 2D)."""
+
+    work_stress: float = 0.0   # work of the imposed stresses on the packing
+    work_strain: float = 0.0   # work of the imposed strain rates
+    dissipation_friction: float = 0.0
+    dissipation_inelastic: float = 0.0   # collisions / velocity jumps (normal and rolling parts)
+    dissipation_cell: float = 0.0        # numerical damping of the implicit cell update: m_h |d hdot|^2 / 2
+
+    def add(self, other: Energy) -> None:
+        for k in self.__dataclass_fields__:
+            setattr(self, k, getattr(self, k) + getattr(other, k))
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass
+class SimState:
+    """Particles, cell, neighbour list and clocks.
+
+    s (N, d) reduced coordinates in [0,1); v (N, d) fluctuating velocity [m/s]; w (N,) angular velocity
+    [rad/s] (2D; (N, 3) in 3D); radius, mass, inertia (N,) [m, kg, kg m^2] (2D: per unit thickness);
+    ids (N,) int64 stable particle ids; image (N, d) int64 periodic image counters (unwrapped
+    s = s + image); disp (N, d) real-space fluctuating displacement since the last rebuild [m].
+    h, hdot (d, d) cell matrix and its velocity; T_acc (d, d) int64 product of all modular remaps;
+    h0_run, h0_stage: un-remapped cells at the start of the run and of the stage (strain references);
+    h_ref: h at the last neighbour rebuild (remapped along).
+    """
+
+    dim: int
+    s: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+    radius: np.ndarray
+    mass: np.ndarray
+    inertia: np.ndarray
+    ids: np.ndarray
+    image: np.ndarray
+    disp: np.ndarray
+    h: np.ndarray
+    hdot: np.ndarray
+    T_acc: np.ndarray
+    h0_run: np.ndarray
+    h0_stage: np.ndarray
+    h_ref: np.ndarray
+    pairs: PairList
+    cell_mass: float = 0.0
+    step: int = 0
+    time: float = 0.0
+    stage: int = 0
+    stage_step: int = 0
+    stage_time: float = 0.0
+    dt_prev: float = 0.0
+    n_remaps: int = 0
+    n_rebuilds: int = 0
+    eq_hold: int = 0
+    energy_run: Energy = field(default_factory=Energy)
+    energy_stage: Energy = field(default_factory=Energy)
+    ke_stage0: float = 0.0     # particle + cell kinetic energy at the start of the stage
+    ke_run0: float = 0.0
+
+    @property
+    def n(self) -> int:
+        return self.s.shape[0]
+
+    @property
+    def inv_mass(self) -> np.ndarray:
+        return 1.0 / self.mass
+
+    @property
+    def inv_inertia(self) -> np.ndarray:
+        return 1.0 / self.inertia
+
+
+def grain_mass_inertia(radius: np.ndarray, density: float, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Disks (2D, per unit thickness): m = rho pi r^2, I = m r^2 / 2. Spheres: m = rho 4/3 pi r^3, I = 2/5 m r^2."""
+    if dim == 2:
+        m = density * np.pi * radius ** 2
+        return m, 0.5 * m * radius ** 2
+    m = density * 4.0 / 3.0 * np.pi * radius ** 3
+    return m, 0.4 * m * radius ** 2
+
+
+def grain_volume(radius: np.ndarray, dim: int) -> np.ndarray:
+    return np.pi * radius ** 2 if dim == 2 else 4.0 / 3.0 * np.pi * radius ** 3

@@ -1,0 +1,51 @@
+"""Compile (or load from the numba cache) every kernel a run uses, on a tiny problem, and time it.
+
+``cdsim warmup`` calls this once before a parallel batch, so that the workers load the cache instead of
+all compiling at once (and racing on the cache files). A run calls it before its first step so that the
+reported simulation time does not include compilation.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+
+def warmup(dim: int = 2) -> float:
+    """Run a few steps of a 3-disk case with stress and with strain control. Returns seconds spent."""
+    t0 = time.perf_counter()
+    from cdsim.config import case_from_dict
+    from cdsim.control import CellControl
+    from cdsim.initial import initial_state
+    from cdsim.step import Stepper
+
+    base = {
+        "simulation": {"dimension": dim, "dt": 1e-3, "seed": 0},
+        "particles": {"count": 3, "density": 1.0, "radius": {"distribution": "mono", "value": 0.1},
+                      "velocity_rms": 0.5},
+        "contact": {"friction": 0.3, "restitution_normal": 0.5},
+        "cell": {"h": [[1.0, 0.0], [0.0, 1.0]]},
+        "stages": [
+            {"until": {"steps": 3}, "control": {"xx": {"stress": 1.0}, "yy": {"stress": 1.0}, "xy": {"stress": 0.0}}},
+            {"until": {"steps": 3}, "control": {"xx": {"strain_rate": 0.0}, "yy": {"strain_rate": -0.1},
+                                                "xy": {"strain_rate": 0.1}}},
+        ],
+    }
+    case = case_from_dict(base)
+    st = initial_state(case)
+    stp = Stepper(case, st)
+    for stage in case.stages:
+        stp.set_stage(CellControl.from_stage(stage, dim, st.cell_mass, 1e3), 1e-3)
+        for _ in range(3):
+            stp.step(st)
+    # the remap kernels
+    from cdsim.core.integrate import remap_pair_shifts, remap_reduced
+
+    Ti = np.eye(dim, dtype=np.int64)
+    wr = np.zeros((st.n, dim), np.int64)
+    s = st.s.copy()
+    remap_reduced(s, Ti, wr)
+    sh = st.pairs.shift.copy()
+    remap_pair_shifts(st.pairs.n, st.pairs.pi, st.pairs.pj, sh, Ti, wr)
+    return time.perf_counter() - t0
