@@ -133,6 +133,88 @@ def warmup():
     typer.echo(f"kernels ready in {_w():.2f} s")
 
 
+@app.command()
+def plot(run_dir: Path = typer.Argument(..., help="run folder"),
+         out: Path | None = typer.Option(None, "--out", help="folder for the figures (default RUN/plots)"),
+         strain: str = typer.Option("auto", "--strain", help="x axis 'against strain': auto (accumulated strain "
+                                    "sum |d strain|) or a log.csv column, e.g. strain_xy")):
+    """PNG figures of stress, p, q/p, packing fraction, coordination and iterations against strain and time."""
+    from cdsim.post.plots import plot_run
+    from cdsim.post.runfolder import NotARunError
+
+    try:
+        m = plot_run(run_dir, out, strain)
+    except (NotARunError, FileNotFoundError, KeyError, ValueError, ImportError) as e:
+        _fail_input([("", str(e).strip("'\""))])
+    typer.echo(f"{m['rows']} log rows, {len(m['stages'])} stage(s): wrote {len(m['files'])} files to "
+               f"{Path(m['files'][0]).parent}")
+
+
+@app.command()
+def info(run: Path = typer.Argument(..., help="run folder, or a checkpoint.h5 file"),
+         json_out: bool = typer.Option(False, "--json", help="print the information as JSON")):
+    """Short summary of a run folder (finished, running or crashed) or of a checkpoint.h5 file."""
+    from cdsim.post.runfolder import NotARunError, format_info, json_clean, run_info
+
+    try:
+        d = run_info(run)
+    except (NotARunError, OSError) as e:
+        _fail_input([("", str(e))])
+    typer.echo(json.dumps(json_clean(d), indent=2, default=str) if json_out else format_info(d))
+
+
+@app.command()
+def analyze(run_dir: Path = typer.Argument(..., help="run folder"),
+            snapshot: int = typer.Option(-1, "--snapshot", help="snapshot index, 0-based (negative: from the end; "
+                                         "default -1 = last)"),
+            out: Path | None = typer.Option(None, "--out", help="folder for the results (default RUN/analysis)"),
+            json_out: bool = typer.Option(False, "--json", help="print the results as JSON")):
+    """Fabric, coordination without rattlers, force distribution, orientations and velocity map of a snapshot."""
+    from cdsim.post.analyze import analyze_run, format_analysis
+    from cdsim.post.runfolder import NotARunError, json_clean
+
+    try:
+        res = analyze_run(run_dir, snapshot, out)
+    except (NotARunError, FileNotFoundError, IndexError, KeyError, ValueError, ImportError) as e:
+        _fail_input([("", str(e).strip("'\""))])
+    typer.echo(json.dumps(json_clean(res), indent=2) if json_out else format_analysis(res))
+
+
+@app.command()
+def sweep(sweep_file: Path = typer.Argument(..., help="sweep file (TOML): base case, output root, grid and/or points"),
+          executor: str | None = typer.Option(None, "--executor", help="local (process pool, default) or dask"),
+          workers: int | None = typer.Option(None, "--workers", min=1,
+                                             help="local worker processes / LocalCluster workers (default: CPUs)"),
+          output: Path | None = typer.Option(None, "-o", "--output", help="output root (default: the file's output)"),
+          set_: list[str] | None = typer.Option(None, "--set", help=SET_HELP + "; applied to every point"),
+          dry_run: bool = typer.Option(False, "--dry-run", help="validate every point and print the plan; run nothing"),
+          json_out: bool = typer.Option(False, "--json", help="print the result (or the plan) as JSON on stdout")):
+    """Run a parameter sweep: one run folder per point and an index.csv; finished points are skipped on a rerun.
+
+    Exit 0: every point succeeded; 1: some run did not exit 0 (see index.csv); 2: bad sweep input, nothing run;
+    130/143: interrupted (run it again to continue). See docs/batch.md.
+    """
+    from cdsim.sweep import SweepInputError, run_sweep
+
+    try:
+        res = run_sweep(sweep_file, overrides=set_ or [], output=output, executor=executor, workers=workers,
+                        dry_run=dry_run, echo=lambda m: typer.echo(m, err=True))
+    except SweepInputError as e:
+        _fail_input(e.problems)
+    if json_out:
+        typer.echo(json.dumps(res.as_dict(), indent=2, default=str))
+    elif dry_run:
+        for r in res.rows:
+            why = f"  ({r['reason']})" if r["reason"] else ""
+            sets = " ".join(f"--set {o}" for o in r["overrides"])
+            typer.echo(f"{r['action']:<7} {r['run_dir']}{why}\n        {sets}")
+        typer.echo(f"{res.counts['points']} points: {res.counts['to_run']} to run, {res.counts['skipped']} finished "
+                   f"before (dry run: nothing was run)")
+    else:
+        typer.echo(f"{res.index}")
+    raise typer.Exit(res.exit_code)
+
+
 def main():
     try:
         app()

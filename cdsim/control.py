@@ -21,13 +21,19 @@ J_kl = sum_{m>=l, (k,m) in S} l_m (h^-1)_lm  (J = h^-1 l, the reduced branch vec
 controls), the Gauss-Seidel sweep treats the cell as one more body: a contact's impulse change dP adds
 dP_k J_kl / m_h to hdot_kl. The kinetic part of M is explicit (seed, after eq. 66).
 
-Cell mass 'auto': m_h = C * (sum of grain masses) * <d> / L, L = V^(1/dim), C = AUTO_MASS_FACTOR.
-Why: for a diagonal component the cell equation reads  m_h L^(dim-2) d^2(eps)/dt^2 ~ dsigma, so the
-time for the cell to move one grain diameter <d> under a stress mismatch of order p is
+Cell mass 'auto': m_h = C * (sum of grain masses) * <d> / L, L = V^(1/dim), C = AUTO_MASS_FACTOR = 0.1.
+Why this form: for a diagonal component the cell equation reads  m_h L^(dim-2) d^2(eps)/dt^2 ~ dsigma,
+so the time for the cell to move one grain diameter <d> under a stress mismatch of order p is
 tau_h = sqrt(m_h <d> / (L^(dim-1) p)), while a grain of density rho relaxes in the inertial time
 t_i = <d> sqrt(rho/p). With this m_h,  tau_h / t_i = sqrt(C * phi)  (phi the packing fraction), the same
-for every N and dim: the cell relaxes on a few grain inertial times, slower than the grains (seed, end
-of §3.2), and much faster than any quasi-static loading (1/strain_rate >> t_i when I << 1).
+for every N and dim, and far shorter than any quasi-static loading time (1/strain_rate >> t_i when I << 1).
+Why C = 0.1 (tau_h ~ 0.3 t_i), lighter than the seed's advice (end of §3.2: a cell slower than the
+grains): measured on sheared and biaxial packings (docs/cell-mass.md), the deviation of a
+stress-controlled component from its target is proportional to m_h (3 % rms / 27 % peak at C = 4, 0.04 %
+/ 0.3 % at C = 0.04, I = 1e-3), while the strain-rate fluctuations (the packing's dilatancy) and the
+iteration counts do not depend on m_h. With the implicit coupling the cell cannot destabilise the
+rigid contacts, and the rate bound below keeps a dilute gas from collapsing through its grains, so a
+light cell only buys a stress that is really the imposed one.
 """
 
 from __future__ import annotations
@@ -38,8 +44,8 @@ import numpy as np
 
 from cdsim.config import COMPONENTS, Stage, StressControl, component_index
 
-#: C in m_h = C * M_grains * <d> / L  (tau_h / t_i = sqrt(C phi) ~ 2 for dense packings)
-AUTO_MASS_FACTOR = 4.0
+#: C in m_h = C * M_grains * <d> / L  (tau_h / t_i = sqrt(C phi) ~ 0.3 for dense packings), see module doc
+AUTO_MASS_FACTOR = 0.1
 #: default safety bound on |hdot_kl / h_ll| of stress-controlled components: the affine relative
 #: displacement of two touching grains within one step stays below this fraction of the smallest radius.
 AUTO_RATE_FRACTION = 0.1

@@ -32,6 +32,9 @@ __all__ = [
 
 #: default bound on the overlap-removal sweeps of :func:`generate_positions`
 DEFAULT_MAX_SWEEPS = 20000
+#: initial over-relaxation of the pushes, and the sweeps without progress before it is halved towards 1
+_RELAX = 1.8
+_PATIENCE = 100
 #: lognormal truncation by resampling gives up after this many rounds (acceptance far too low)
 _MAX_RESAMPLE_ROUNDS = 1000
 
@@ -151,30 +154,36 @@ def generate_positions(radii, h, rng: np.random.Generator, gap: float | None = N
 
     Guarantee: every pair, through every image, has centre distance >= r_i + r_j + gap (default
     gap = 1e-6 x mean radius, so that grains start strictly apart). Raises GenerationError if no such
-    state is reached within ``max_sweeps`` sweeps (packing fraction too high), or if the cell is
+    state is reached within ``max_sweeps`` sweeps or the relaxation stalls (packing fraction too high;
+    at 0.95 in 2D it gives up after ~2000 sweeps, about 1 s per 10^3 grains), or if the cell is
     narrower than the largest interaction distance 2 r_max + gap along some axis (a grain would touch
     its own image).
 
     Algorithm (random gas + iterative overlap removal, all loops in numba, O(N) per sweep):
-      1. centres uniform in the reduced cell (``rng.random((N, d))``);
+      1. centres uniform in the reduced cell (``rng.random((N, d))``), then the grains renumbered once
+         by bin (stable counting sort) so that neighbours sit close in memory (about 2x faster sweeps at
+         10^5 grains); the result comes back in the input order of ``radii``;
       2. sweeps, each: wrap into [0, 1); counting-sort the grains into a cell list binned in REDUCED
          coordinates, the bin count along axis k set by the perpendicular width w_k so that the reduced
          bin size covers the cutoff 2 r_max + gap (correct in tilted cells); for every pair (i < j,
          image n) found in the 3^d neighbour (bin, shift) combinations with gap below ``gap``, push the
          two grains apart along their centre line, at once (Gauss-Seidel, sequential in bin order:
          deterministic), to a gap of 2 x ``gap`` (target slightly above the threshold so that round-off
-         cannot leave pairs hovering at it), with the correction over-relaxed by 10%, and shared in
-         inverse proportion to the grain volumes (a small grain moves more than a large one);
+         cannot leave pairs hovering at it), the correction shared in inverse proportion to the grain
+         volumes (a small grain moves more than a large one) and OVER-RELAXED by a factor 1.8 (as in
+         SOR: 5-20x fewer sweeps than plain pushes for a dense gas), with a safeguard: after 100 sweeps
+         without a new lowest largest-overlap the factor is halved towards 1 (1.8 -> 1.4 -> 1.2 ...),
+         so an oscillating over-relaxed sweep still ends up converging;
       3. stop after the first sweep that finds no pair with gap < ``gap``: that sweep moved nothing, so
          its cell list was exact and the guarantee holds for all pairs and images (tiny cells too: with
          one or two bins along an axis the neighbour combinations are all 3 images of each candidate).
     """
     r = np.ascontiguousarray(radii, dtype=np.float64)
+    if r.ndim != 1:
+        raise GenerationError("radii must be a 1-D array")
     h = _check_h(h)
     dim = h.shape[0]
     n = r.shape[0]
-    if r.ndim != 1:
-        raise GenerationError("radii must be a 1-D array")
     if n == 0:
         return np.zeros((0, dim))
     if not np.all(r > 0.0) or not np.all(np.isfinite(r)):
@@ -193,27 +202,40 @@ def generate_positions(radii, h, rng: np.random.Generator, gap: float | None = N
             "periodic image"
         )
     phi = float(np.sum(grain_volumes(r, dim))) / float(np.linalg.det(h))
-    nbins = _bin_counts(widths, cutoff, n)
+    if phi >= 1.0:
+        raise GenerationError(f"packing fraction {phi:.4g} >= 1: the grains cannot fit in the cell")
+    nbins = _bin_counts(widths, cutoff + 1e-12 * float(np.max(np.abs(h))), n)
     nb_total = int(np.prod(nbins))
 
-    s = np.ascontiguousarray(rng.random((n, dim)))
-    weight = r**dim
+    s0 = np.ascontiguousarray(rng.random((n, dim)))
     hinv = np.ascontiguousarray(np.linalg.inv(h))
     bin_of = np.empty(n, np.int64)
     bin_start = np.empty(nb_total + 1, np.int64)
     order = np.empty(n, np.int64)
-    stats = np.zeros(3)
-    target_gap = 2.0 * gap if gap > 0.0 else 1e-9 * float(np.mean(r))
-    sweeps = _k.remove_overlaps(s, r, weight, np.ascontiguousarray(h), hinv, nbins, gap, target_gap, 1.1,
-                                int(max_sweeps), bin_of, bin_start, order, stats)
-    if sweeps > max_sweeps:
+    stats = np.zeros(4)
+    # Work on a copy sorted by bin (stable counting sort): neighbours sit close in memory, which keeps a
+    # sweep over 10^5 grains in cache (~2x faster); grains move little, so one sort at the start is enough.
+    _k.bin_particles(s0, nbins, bin_of, bin_start, order)
+    perm = order.copy()
+    s = np.ascontiguousarray(s0[perm])
+    rw = np.ascontiguousarray(r[perm])
+    # The kernel tests gaps against a threshold raised by a few ulps of the cell size, so that the
+    # guarantee survives a differently rounded evaluation of the same distances (e.g. a numpy oracle).
+    check_gap = gap + 1e-12 * float(np.max(np.abs(h)))
+    target_gap = 2.0 * check_gap if gap > 0.0 else check_gap + 1e-9 * float(np.mean(r))
+    sweeps = _k.remove_overlaps(s, rw, rw**dim, np.ascontiguousarray(h), hinv, nbins, check_gap, target_gap,
+                                _RELAX, _PATIENCE, int(max_sweeps), bin_of, bin_start, order, stats)
+    if sweeps > max_sweeps or sweeps < 0:
+        why = f"within {max_sweeps} sweeps" if sweeps > 0 else f"(stalled after {-sweeps} sweeps)"
         raise GenerationError(
-            f"could not remove the overlaps of {n} grains at packing fraction {phi:.4g} in {dim}D within "
-            f"{max_sweeps} sweeps ({int(stats[0])} pairs still closer than the gap {gap:.3g}, deepest "
-            f"overlap {stats[2]:.3g}); lower the packing fraction (the generator reaches about "
+            f"could not remove the overlaps of {n} grains at packing fraction {phi:.4g} in {dim}D {why}: "
+            f"{int(stats[0])} pairs still closer than the gap {gap:.3g}, deepest overlap "
+            f"{max(0.0, stats[2] - gap):.3g}; lower the packing fraction (the generator reaches about "
             "0.80 in 2D and 0.55 in 3D) and compress the gas in a first stage instead"
         )
-    return s
+    out = np.empty_like(s)
+    out[perm] = s
+    return out
 
 
 def generate_sample(radius_model, count: int, dim: int, seed: int, packing_fraction: float | None = None,

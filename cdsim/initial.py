@@ -120,3 +120,31 @@ def initial_state(case: Case, base_dir: Path | None = None) -> SimState:
     st.cell_mass = (auto_cell_mass(st.mass, st.radius, st.h) * case.cell.mass_scale
                     if case.cell.mass == "auto" else float(case.cell.mass))
     return st
+
+
+def state_from_arrays(positions, radius, h, density: float = 1.0, velocities=None, angular_velocities=None,
+                      mass=None, inertia=None) -> SimState:
+    """A state from explicit real-space positions (N, d), radii and cell h (for tests, scripts, imports).
+
+    Positions are wrapped into the cell; masses and moments of inertia follow from the density unless
+    given (pass mass=np.inf for a grain that no impulse can move)."""
+    h = np.array(h, float)
+    dim = h.shape[0]
+    radius = np.asarray(radius, float)
+    n = radius.shape[0]
+    pos = np.asarray(positions, float).reshape(n, dim)
+    s = np.linalg.solve(h, pos.T).T
+    image = np.floor(s).astype(np.int64)
+    s = s - image
+    m, I = grain_mass_inertia(radius, density, dim)
+    if mass is not None:
+        m = np.asarray(mass, float) * np.ones(n)
+    if inertia is not None:
+        I = np.asarray(inertia, float) * np.ones(n)
+    v = np.zeros((n, dim)) if velocities is None else np.array(velocities, float).reshape(n, dim)
+    w = (np.zeros(n) if dim == 2 else np.zeros((n, 3))) if angular_velocities is None \
+        else np.array(angular_velocities, float)
+    return SimState(dim=dim, s=s, v=v, w=w, radius=radius, mass=m, inertia=I, ids=np.arange(n, dtype=np.int64),
+                    image=image, disp=np.zeros((n, dim)), h=h.copy(), hdot=np.zeros((dim, dim)),
+                    T_acc=np.eye(dim, dtype=np.int64), h0_run=h.copy(), h0_stage=h.copy(), h_ref=h.copy(),
+                    pairs=PairList.empty(dim, 16))

@@ -71,6 +71,7 @@ class StepReport:
     remapped: bool
     rate_limited: bool
     alert: float
+    drift: float             # centre-of-mass velocity removed after the solve (round-off only) [m/s]
 
 
 class Stepper:
@@ -211,7 +212,7 @@ class Stepper:
                               if cell_on else 0.0),
         )
         # ---- co-moving frame, then positions
-        remove_drift(st.v, st.mass)
+        drift = remove_drift(st.v, st.mass)
         h_new = h + dt * hdot
         hinv_new = inverse(h_new)
         if advance_positions(st.s, st.v, hinv_new, dt, self.wraps, st.image, st.disp):
@@ -251,6 +252,7 @@ class Stepper:
             kinetic_energy=float(ke_t1 + ke_r1), translational_energy=float(ke_t1),
             cell_kinetic_energy=ctl.cell_kinetic_energy(st.hdot),
             energy=e, rebuilt=rebuilt, remapped=remapped, rate_limited=rate_limited, alert=float(alert),
+            drift=float(drift),
         )
 
     def packing_fraction(self, st: SimState) -> float:

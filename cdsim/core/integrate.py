@@ -121,30 +121,41 @@ def remap_pair_shifts(npairs, pi, pj, pshift, Tinv, wraps):
 
 @jit
 def kinetic_sums(v, w, mass, inertia, K):
-    """K (d, d) <- sum m v (x) v. Returns (translational KE, rotational KE, total mass, max speed).
-    w is (N,) in 2D (about z) or (N, 3) in 3D (isotropic inertia)."""
+    """K (d, d) <- sum m (v - V)(x)(v - V) about the centre-of-mass velocity V (Galilean invariant: the
+    kinetic stress is that of the peculiar velocities). Returns (translational KE about V, rotational KE,
+    total mass, largest speed relative to V). w is (N,) in 2D (about z) or (N, 3) in 3D."""
     N, d = v.shape
+    mtot = 0.0
+    V = np.zeros(d)
+    for i in range(N):
+        mtot += mass[i]
+        for a in range(d):
+            V[a] += mass[i] * v[i, a]
+    for a in range(d):
+        V[a] /= mtot
     for a in range(d):
         for b in range(d):
             K[a, b] = 0.0
     ke_t = 0.0
-    ke_r = 0.0
-    mtot = 0.0
     vmax = 0.0
+    u = np.empty(d)
     for i in range(N):
         m = mass[i]
-        mtot += m
         sp = 0.0
         for a in range(d):
-            sp += v[i, a] * v[i, a]
+            u[a] = v[i, a] - V[a]
+            sp += u[a] * u[a]
+        for a in range(d):
             for b in range(d):
-                K[a, b] += m * v[i, a] * v[i, b]
+                K[a, b] += m * u[a] * u[b]
         ke_t += 0.5 * m * sp
         if sp > vmax:
             vmax = sp
-        if w.ndim == 1:
+    ke_r = 0.0
+    if w.ndim == 1:
+        for i in range(N):
             ke_r += 0.5 * inertia[i] * w[i] * w[i]
-    if w.ndim == 2:
+    else:
         for i in range(N):
             acc = 0.0
             for a in range(w.shape[1]):

@@ -9,18 +9,19 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 import os
 from pathlib import Path
 
+import numpy as np
+
 
 def _fmt(x) -> str:
-    if isinstance(x, bool):
+    if isinstance(x, (bool, np.bool_)):
         return "1" if x else "0"
-    if isinstance(x, float):
-        if math.isnan(x) or math.isinf(x):
-            return repr(x)
-        return repr(x)  # shortest round-trip repr: bitwise reproducible text
+    if isinstance(x, (float, np.floating)):
+        return repr(float(x))  # shortest round-trip repr: bitwise reproducible text ('nan', 'inf' too)
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
     return str(x)
 
 

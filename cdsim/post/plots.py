@@ -1,0 +1,263 @@
+"""PNG figures of a run (log.csv) and of a snapshot analysis, with matplotlib's Agg canvas.
+
+No pyplot: figures are ``matplotlib.figure.Figure`` objects saved directly (no global state, no display).
+
+``plot_run`` draws, against strain and against time, one figure per quantity: the stress components
+(every ``stress_*`` column of the header), p and q, q/p, packing fraction, coordination, solver iterations;
+plus ``overview.png``. Stage boundaries are dashed vertical lines with the stage names on top. The strain
+axis is, by default, the accumulated strain ``sum over rows of sqrt(sum_kl (d strain_kl)^2)`` over the
+``strain_<kl>`` columns (monotone over every stage; it is |gamma| in simple shear and sqrt(2) |eps| in a 2D
+isotropic compression); ``strain="strain_xy"`` (any log column) plots against that column instead. Beside
+the PNGs: ``plot_data.csv`` (the x axes and every plotted column, one row per log row) and ``plots.json``
+(the files and, per figure and panel, the number of points of every line as drawn).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from cdsim.post.runfolder import RunFolder, RunLog
+
+__all__ = ["plot_run", "strain_axis", "QUANTITIES"]
+
+# name, title, y label, columns (a trailing * is a prefix), log-scale?
+QUANTITIES = [
+    ("stress", "Stress components (compression positive)", "stress", ["stress_*"]),
+    ("p_q", "Mean stress p and deviator q", "stress", ["p", "q"]),
+    ("q_over_p", "Stress ratio q/p", "q/p", ["q_over_p"]),
+    ("packing_fraction", "Packing fraction", "packing fraction", ["packing_fraction"]),
+    ("coordination", "Coordination number z = 2 Nc / N", "z", ["coordination"]),
+    ("iterations", "Solver iterations per step", "iterations", ["iterations"]),
+]
+
+
+def _new_figure(w: float, h: float):
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise ImportError("the figures need matplotlib: pip install matplotlib") from None
+
+    return Figure(figsize=(w, h), dpi=110, layout="constrained")
+
+
+def strain_axis(log: RunLog, strain: str = "auto") -> tuple[np.ndarray, str]:
+    """The x values for "against strain" and their label."""
+    if strain != "auto":
+        if strain not in log:
+            raise KeyError(f"log.csv has no column {strain!r} (columns: {', '.join(log.columns)})")
+        return np.asarray(log[strain], dtype=float), strain
+    comps = [c for c in log.columns if c.startswith("strain_") and not c.startswith("strain_rate")]
+    if not comps:
+        return np.arange(len(log), dtype=float), "log row"
+    E = np.stack([np.nan_to_num(np.asarray(log[c], dtype=float)) for c in comps], axis=1)
+    dE = np.diff(np.vstack([np.zeros((1, E.shape[1])), E]), axis=0)
+    return np.cumsum(np.sqrt((dE**2).sum(axis=1))), "accumulated strain  sum |d strain|"
+
+
+def _columns(log: RunLog, spec: list[str]) -> list[str]:
+    out = []
+    for s in spec:
+        if s.endswith("*"):
+            out += [c for c in log.columns if c.startswith(s[:-1])]
+        elif s in log:
+            out.append(s)
+    return out
+
+
+def _mark_stages(ax, x: np.ndarray, spans: list[dict], names_on_top: bool = True) -> None:
+    from matplotlib.transforms import blended_transform_factory
+
+    tr = blended_transform_factory(ax.transData, ax.transAxes)
+    for k, sp in enumerate(spans):
+        x0 = x[sp["row_first"]] if k == 0 else x[spans[k - 1]["row_last"]]
+        x1 = x[sp["row_last"]]
+        if k > 0:
+            ax.axvline(x0, color="0.35", ls="--", lw=0.9, zorder=0)
+        if names_on_top and math.isfinite(x0) and math.isfinite(x1):
+            ax.text(0.5 * (x0 + x1), 1.01, sp["name"] or f"stage {sp['index']}", transform=tr, ha="center",
+                    va="bottom", fontsize=8, color="0.25")
+
+
+def _draw(ax, x, log: RunLog, cols: list[str], spans, xlabel: str, ylabel: str, max_iter=None) -> list[dict]:
+    lines = []
+    for c in cols:
+        y = np.asarray(log[c], dtype=float)
+        (ln,) = ax.plot(x, y, lw=1.2, label=c)
+        lines.append({"label": c, "n_points": int(len(ln.get_xdata()))})
+    if cols == ["iterations"] and "unconverged_steps" in log:
+        bad = np.asarray(log["unconverged_steps"], dtype=float) > 0
+        if bad.any():
+            ax.plot(x[bad], np.asarray(log["iterations"])[bad], "x", color="C3", ms=4,
+                    label="rows with unconverged steps")
+        if max_iter:
+            ax.axhline(max_iter, color="C3", lw=0.8, ls=":", label=f"max_iterations = {max_iter}")
+    _mark_stages(ax, x, spans)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    if len(cols) > 1 or cols == ["iterations"]:
+        ax.legend(fontsize=8, loc="best")
+    return lines
+
+
+def plot_run(run: str | Path | RunFolder, out_dir: str | Path | None = None, strain: str = "auto") -> dict:
+    """Write the run's PNG figures into ``out_dir`` (default RUN/plots); returns the plots.json content."""
+    rf = run if isinstance(run, RunFolder) else RunFolder(run)
+    log = rf.log()
+    if len(log) == 0:
+        raise ValueError(f"{rf.path / 'log.csv'} has no complete data row yet")
+    out = Path(out_dir) if out_dir is not None else rf.path / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+    x_strain, strain_label = strain_axis(log, strain)
+    x_time = np.asarray(log["time"], dtype=float)
+    spans = log.stage_spans()
+    max_iter = rf.case.get("solver", {}).get("max_iterations")
+    manifest = {"run": str(rf.path), "rows": len(log), "skipped_rows": log.skipped,
+                "strain_axis": strain_label, "stages": spans, "figures": {}, "files": []}
+    plotted = {}
+    for name, title, ylabel, spec in QUANTITIES:
+        cols = _columns(log, spec)
+        if not cols:
+            continue
+        fig = _new_figure(11, 4)
+        axs = fig.subplots(1, 2)
+        panels = []
+        for ax, x, xl in ((axs[0], x_strain, strain_label), (axs[1], x_time, "time")):
+            panels.append({"x": xl, "lines": _draw(ax, x, log, cols, spans, xl, ylabel, max_iter)})
+        fig.suptitle(f"{title}  ({rf.path.name})")
+        path = out / f"{name}.png"
+        fig.savefig(path)
+        manifest["figures"][name] = {"file": path.name, "panels": panels}
+        manifest["files"].append(str(path))
+        for c in cols:
+            plotted[c] = log[c]
+    # overview: all quantities against strain
+    present = [(n, t, y, _columns(log, s)) for n, t, y, s in QUANTITIES if _columns(log, s)]
+    fig = _new_figure(12, 3.0 * math.ceil(len(present) / 2))
+    axs = np.atleast_1d(fig.subplots(math.ceil(len(present) / 2), 2)).ravel()
+    panels = []
+    for ax, (_n, t, y, cols) in zip(axs, present, strict=False):
+        panels.append({"x": strain_label, "lines": _draw(ax, x_strain, log, cols, spans, strain_label, y, max_iter)})
+        ax.set_title(t, fontsize=9, pad=14)
+    for ax in axs[len(present):]:
+        ax.set_visible(False)
+    fig.suptitle(f"{rf.path.name}: {len(log)} log rows, {len(spans)} stage(s)")
+    path = out / "overview.png"
+    fig.savefig(path)
+    manifest["figures"]["overview"] = {"file": path.name, "panels": panels}
+    manifest["files"].append(str(path))
+    # the data as plotted
+    path = out / "plot_data.csv"
+    cols = {"step": log["step"], "time": x_time, "stage_index": log["stage_index"], "strain_axis": x_strain,
+            **plotted}
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(list(cols))
+        for r in range(len(log)):
+            w.writerow([repr(float(v[r])) for v in cols.values()])
+    manifest["files"].append(str(path))
+    path = out / "plots.json"
+    manifest["files"].append(str(path))
+    path.write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    return manifest
+
+
+# ----------------------------------------------------------------------------- analysis figures
+def analysis_figures(frame, res, c, coord, pdf, fitline, oh, model, prefix) -> list[Path]:
+    """The PNGs of ``cdsim analyze``: force distribution, contact orientations, velocity map."""
+    files = []
+    tag = f"snapshot {res['snapshot']} (step {res['step']}, t = {res['time']:.4g}, {res.get('stage', '')})"
+    # forces
+    fo = res["forces"]
+    fig = _new_figure(10, 4)
+    a1, a2 = fig.subplots(1, 2)
+    w = np.diff(pdf["edges"])
+    for ax in (a1, a2):
+        ax.bar(pdf["center"], pdf["density"], width=w, color="C0", alpha=0.6, edgecolor="C0", label="P(f/<f>)")
+        if np.isfinite(fitline).any():
+            ax.plot(pdf["center"], fitline, "C3-", lw=1.5,
+                    label=f"exp(beta(1 - x)), beta = {fo['beta']:.2f} +- {fo['beta_err']:.2f}")
+        ax.axvline(1.0, color="0.4", ls=":", lw=0.8)
+        ax.set_xlabel("f_n / <f_n>")
+        ax.set_ylabel("probability density")
+        ax.grid(alpha=0.3)
+    a2.set_yscale("log")
+    a1.legend(fontsize=8)
+    fig.suptitle(f"Normal-force distribution, {res['n_contacts']} contacts; {tag}", fontsize=10)
+    p = Path(f"{prefix}_forces.png")
+    fig.savefig(p)
+    files.append(p)
+    # orientations (polar)
+    fig = _new_figure(10, 4.6)
+    ax1 = fig.add_subplot(1, 2, 1, projection="polar")
+    ax2 = fig.add_subplot(1, 2, 2, projection="polar")
+    width = np.diff(oh["edges"])
+    ax1.bar(oh["center"], oh["density"], width=width, color="C0", alpha=0.6, edgecolor="C0", label="P(theta)")
+    th = np.append(oh["center"], oh["center"][0])
+    ax1.plot(th, np.append(model, model[0]), "C3-", lw=1.5, label="(1 + a cos 2(theta - theta_a)) / 2pi")
+    fab = res["fabric"]
+    ax1.set_title(f"contact orientations: a = {fab['anisotropy']:.3f}, theta_a = {fab['direction_deg']:.1f} deg",
+                  fontsize=9)
+    ax1.legend(fontsize=7, loc="lower left", bbox_to_anchor=(-0.1, -0.18))
+    mf = np.nan_to_num(oh["mean_force_ratio"])
+    ax2.bar(oh["center"], mf, width=width, color="C2", alpha=0.6, edgecolor="C2")
+    fw = res["force_weighted_fabric"]
+    ax2.set_title(f"mean normal force / <f_n> by direction (a_cn = {fw['anisotropy']:.3f})", fontsize=9)
+    fig.suptitle(tag, fontsize=10)
+    p = Path(f"{prefix}_orientation.png")
+    fig.savefig(p)
+    files.append(p)
+    if frame["dim"] == 2:
+        files.append(velocity_map_figure(frame, res, coord, Path(f"{prefix}_velocity_map.png"), tag))
+    return files
+
+
+def velocity_map_figure(frame, res, coord, path: Path, tag: str = "") -> Path:
+    """Fluctuating velocities as arrows in the cell and its 8 periodic images (seed Fig. 6)."""
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Circle, Polygon
+
+    from cdsim.post.analyze import velocity_map
+
+    vm = velocity_map(frame)
+    h = np.asarray(frame["h"], dtype=float)
+    a1, a2 = h[:, 0], h[:, 1]
+    fig = _new_figure(9, 9)
+    ax = fig.subplots()
+    rat = np.tile(coord["rattler_mask"], 9)
+    circles = [Circle((x, y), r) for x, y, r in zip(vm["x"], vm["y"], vm["radius"], strict=True)]
+    ax.add_collection(PatchCollection(circles, facecolor=np.where(rat, "#f7ebe3", "#e6e6e6"),
+                                      edgecolor="none", zorder=1))
+    for m in (-1, 0, 1):
+        for k in (-1, 0, 1):
+            o = m * a1 + k * a2
+            quad = np.array([o, o + a1, o + a1 + a2, o + a2])
+            central = m == 0 and k == 0
+            ax.add_patch(Polygon(quad, closed=True, fill=False, edgecolor="k" if central else "0.45",
+                                 lw=1.6 if central else 0.8, ls="-" if central else "--", zorder=3))
+    speed = vm["speed"]
+    dmean = 2.0 * float(np.mean(frame["radius"]))
+    vref = float(np.percentile(speed, 95)) if len(speed) and np.percentile(speed, 95) > 0 else 1.0
+    # arrow of the 95th-percentile speed = 1.5 mean diameters long
+    q = ax.quiver(vm["x"], vm["y"], vm["vx"], vm["vy"], speed, cmap="viridis", angles="xy", scale_units="xy",
+                  scale=vref / (1.5 * dmean), width=0.0022, zorder=4)
+    ax.quiverkey(q, 0.70, -0.075, vref, f"{vref:.3g} (95th percentile speed)", labelpos="E", coordinates="axes",
+                 fontproperties={"size": 8})
+    cb = fig.colorbar(q, ax=ax, shrink=0.7, pad=0.01)
+    cb.set_label("|v| (fluctuating)")
+    corners = np.array([m * a1 + k * a2 for m in (-1, 2) for k in (-1, 2)])
+    pad = dmean
+    ax.set_xlim(corners[:, 0].min() - pad, corners[:, 0].max() + pad)
+    ax.set_ylim(corners[:, 1].min() - pad, corners[:, 1].max() + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_title(f"Fluctuating velocity in the cell (solid) and its 8 periodic images\n{tag}; "
+                 "rattlers shaded", fontsize=9)
+    fig.savefig(path, dpi=90)
+    return path

@@ -1,0 +1,270 @@
+"""Render one snapshot of a cdsim run with ParaView (pvpython): grains, force chains, cell.
+
+    xvfb-run -a -s "-screen 0 1280x1024x24" pvpython scripts/pv_render.py RUN [--step K] [--out PNG]
+
+RUN is a run folder (its snapshots.xdmf is opened with ParaView's own reader, by default the one
+OpenDataFile picks, Xdmf3ReaderS in 5.11) or the .xdmf file itself. The picture:
+
+- grains: the particle block (block 0) glyphed with filled 2D circles scaled by the ``radius`` array
+  (the glyph source is a circle of diameter 1, so ScaleFactor = 2 makes the glyph radius the grain
+  radius), coloured by |velocity| (the fluctuating velocity);
+- force chains: the contact block (block 1), threshold ``particle_i >= 0`` (hides the placeholder line of
+  a frame without contacts), then tubes whose radius is proportional to ``normal_force``
+  (the largest force gets ``--chain-width`` times the mean grain radius); each contact is a short segment
+  from a grain centre to its neighbour's periodic image, so chains stick out of the cell by at most a
+  grain, never cross it;
+- the cell: its edges (block 2) as thick black lines.
+
+Blocks are picked by index among the leaves of the reader's output (0 particles, 1 contacts, 2 cell): the
+readers name and nest them differently (Xdmf3ReaderS puts the three grids in one multipiece).
+``--step K`` is the snapshot (ParaView time-step) index, 0-based; negative counts from the end; default
+the last one. ``--json`` prints one line ``PV_RENDER {...}`` with what was drawn (counts, extents).
+"""
+
+import argparse
+import builtins
+import json
+import os
+import sys
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("run", help="run folder (or its snapshots.xdmf)")
+    p.add_argument("--step", type=int, default=-1, help="snapshot index (ParaView time step), default -1 = last")
+    p.add_argument("--out", default=None, help="PNG to write (default RUN/render_<K>.png)")
+    p.add_argument("--reader", default="auto", help="auto (OpenDataFile), Xdmf3ReaderS, Xdmf3ReaderT or XDMFReader")
+    p.add_argument("--size", default="1300x1100", help="image size WxH in pixels (the right 12 %% hold the colour bar)")
+    p.add_argument("--chain-width", type=float, default=0.5,
+                   help="largest tube radius, in mean grain radii (default 0.5)")
+    p.add_argument("--chain-ref", type=float, default=3.0,
+                   help="tube radius = chain-width * <R> * f_n / (chain-ref * <f_n>), capped at chain-width * <R>; "
+                        "0: proportional to f_n / max f_n, no cap (default 3)")
+    p.add_argument("--colormap", default="Cool to Warm")
+    p.add_argument("--json", action="store_true", help="print a PV_RENDER {...} line with what was drawn")
+    return p.parse_args(argv)
+
+
+LEAF_SCRIPT = """
+import vtk
+inp = self.GetInputDataObject(0, 0)
+out = self.GetOutputDataObject(0)
+k = {k}
+if inp.IsA("vtkDataObjectTree"):
+    it = inp.NewTreeIterator()
+    it.VisitOnlyLeavesOn()
+    it.SkipEmptyNodesOff()
+    it.InitTraversal()
+    i = 0
+    while not it.IsDoneWithTraversal():
+        if i == k:
+            obj = it.GetCurrentDataObject()
+            if obj is not None:
+                out.ShallowCopy(obj)
+            break
+        i += 1
+        it.GoToNextItem()
+elif k == 0:
+    out.ShallowCopy(inp)
+"""
+
+
+def leaf(simple, source, k):
+    """The k-th leaf block of a composite source (by position, not by name)."""
+    pf = simple.ProgrammableFilter(Input=source)
+    pf.OutputDataSetType = "vtkUnstructuredGrid"
+    pf.Script = LEAF_SCRIPT.format(k=int(k))
+    pf.CopyArrays = 0
+    return pf
+
+
+def open_reader(simple, path, name):
+    if name == "auto":
+        r = simple.OpenDataFile(path)
+        if r is None:
+            sys.exit(f"pv_render: ParaView found no reader for {path}")
+        return r
+    ctor = getattr(simple, name)
+    return ctor(FileNames=[path]) if name == "XDMFReader" else ctor(FileName=[path])
+
+
+def array_range(proxy, where, name, comp=-1):
+    info = proxy.GetDataInformation()
+    fd = info.GetPointDataInformation() if where == "POINTS" else info.GetCellDataInformation()
+    ai = fd.GetArrayInformation(name)
+    return None if ai is None else ai.GetComponentRange(comp)
+
+
+def main(argv):
+    args = parse_args(argv)
+    path = args.run
+    if os.path.isdir(path):
+        path = os.path.join(path, "snapshots.xdmf")
+    if not os.path.isfile(path):
+        sys.exit(f"pv_render: {path} does not exist")
+    run_dir = os.path.dirname(os.path.abspath(path))
+    import paraview.simple as simple
+
+    reader = open_reader(simple, os.path.abspath(path), args.reader)
+    reader.UpdatePipelineInformation()
+    tv = reader.TimestepValues
+    times = list(tv) if hasattr(tv, "__len__") else ([tv] if tv is not None else [0.0])
+    n = len(times)
+    k = args.step
+    if not -n <= k < n:
+        sys.exit(f"pv_render: --step {k} out of range, the series has {n} snapshots (0..{n - 1})")
+    k = k % n
+    t = times[k]
+    out = args.out or os.path.join(run_dir, f"render_{k:06d}.png")
+    w, h = (int(v) for v in args.size.lower().split("x"))
+
+    view = simple.CreateView("RenderView")
+    view.ViewSize = [w, h]
+    view.Background = [1.0, 1.0, 1.0]
+    try:
+        view.UseColorPaletteForBackground = 0
+    except AttributeError:
+        pass
+    view.OrientationAxesVisibility = 0
+    view.CameraParallelProjection = 1
+    view.ViewTime = t
+    simple.SetActiveView(view)
+    # (pvpython's __main__ may see numpy_interface's max/min: builtins.max is used below on purpose)
+
+    particles = leaf(simple, reader, 0)
+    contacts = leaf(simple, reader, 1)
+    cell = leaf(simple, reader, 2)
+    for s in (particles, contacts, cell):
+        s.UpdatePipeline(t)
+    pinfo = particles.GetDataInformation()
+    n_particles = pinfo.GetNumberOfPoints()
+    rr = array_range(particles, "POINTS", "radius", 0)
+    if n_particles == 0 or rr is None:
+        sys.exit("pv_render: block 0 has no particles with a 'radius' array")
+    from paraview import servermanager
+
+    pdata = servermanager.Fetch(particles)
+    import numpy as np
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    radius = vtk_to_numpy(pdata.GetPointData().GetArray("radius"))
+    xyz = vtk_to_numpy(pdata.GetPoints().GetData())
+    r_mean = float(radius.mean())
+    r_max = float(radius.max())
+
+    # --- grains: filled circles of the grain's radius, coloured by |v|
+    glyph = simple.Glyph(Input=particles, GlyphType="Sphere")
+    glyph.GlyphType.Radius = 0.5     # the default; ScaleFactor 2 then makes the glyph radius = radius
+    glyph.GlyphType.ThetaResolution = 48
+    glyph.GlyphType.PhiResolution = 9      # odd: a latitude ring on the equator, the outline is exact
+    glyph.OrientationArray = ["POINTS", "No orientation array"]
+    glyph.ScaleArray = ["POINTS", "radius"]
+    glyph.ScaleFactor = 2.0
+    glyph.GlyphMode = "All Points"
+    glyph.UpdatePipeline(t)
+    gd = simple.Show(glyph, view)
+    gd.Ambient, gd.Diffuse, gd.Specular = 1.0, 0.0, 0.0   # flat colour: a sphere seen along z is a disk
+    simple.ColorBy(gd, ("POINTS", "velocity", "Magnitude"))
+    lut = simple.GetColorTransferFunction("velocity")
+    lut.ApplyPreset(args.colormap, True)
+    vr = array_range(particles, "POINTS", "velocity", -1)
+    if vr is not None and vr[1] > vr[0]:
+        lut.RescaleTransferFunction(0.0, vr[1])
+    gd.SetScalarBarVisibility(view, True)
+    bar = simple.GetScalarBar(lut, view)
+    bar.Title = "fluctuating speed"
+    bar.WindowLocation = "Any Location"
+    bar.Orientation = "Vertical"
+    bar.Position = [0.89, 0.25]
+    bar.ScalarBarLength = 0.5
+    bar.ComponentTitle = ""
+    bar.TitleColor = [0, 0, 0]
+    bar.LabelColor = [0, 0, 0]
+    bar.RangeLabelFormat = "%-#.3g"
+
+    # --- force chains: contacts with particle_i >= 0, tube radius proportional to normal_force
+    thr = simple.Threshold(Input=contacts)
+    thr.Scalars = ["CELLS", "particle_i"]
+    thr.LowerThreshold = 0
+    thr.UpperThreshold = 2 ** 62
+    thr.ThresholdMethod = "Between"
+    thr.UpdatePipeline(t)
+    n_shown = thr.GetDataInformation().GetNumberOfCells()
+    n_block = contacts.GetDataInformation().GetNumberOfCells()
+    fr = array_range(thr, "CELLS", "normal_force", 0) if n_shown else None
+    max_len = 0.0
+    if n_shown and fr is not None and fr[1] > 0:
+        calc = simple.Calculator(Input=thr)
+        calc.AttributeType = "Cell Data"
+        calc.ResultArrayName = "tube_radius"
+        # proportional to normal_force up to --chain-ref times the mean force, constant above it
+        fn_mean = float(np.mean(vtk_to_numpy(servermanager.Fetch(thr).GetCellData().GetArray("normal_force"))))
+        f_ref = fn_mean * args.chain_ref if args.chain_ref > 0 else fr[1]
+        rmax_tube = args.chain_width * r_mean
+        calc.Function = f"min(normal_force * {rmax_tube / f_ref!r}, {rmax_tube!r})"
+        c2p = simple.CellDatatoPointData(Input=calc)
+        up = simple.Transform(Input=simple.ExtractSurface(Input=c2p))  # Tube wants polydata
+        up.Transform = "Transform"
+        up.Transform.Translate = [0.0, 0.0, 1.5 * r_max]               # above the grains (spheres)
+        tube = simple.Tube(Input=up)
+        tube.Scalars = ["POINTS", "tube_radius"]
+        tube.VaryRadius = "By Absolute Scalar"
+        tube.Radius = 1.0
+        tube.NumberofSides = 10
+        tube.Capping = 1
+        td = simple.Show(tube, view)
+        td.ColorArrayName = ["POINTS", ""]
+        td.AmbientColor = td.DiffuseColor = [0.0, 0.0, 0.0]
+        td.Ambient, td.Diffuse, td.Specular = 1.0, 0.0, 0.0
+        cdata = servermanager.Fetch(thr)
+        pts = vtk_to_numpy(cdata.GetPoints().GetData())
+        seg = pts[1::2] - pts[0::2] if len(pts) >= 2 else np.zeros((0, 3))
+        max_len = float(np.linalg.norm(seg, axis=1).max()) if len(seg) else 0.0
+
+    # --- cell edges, lifted above the disks so that they are never hidden
+    lift = simple.Transform(Input=cell)
+    lift.Transform = "Transform"
+    lift.Transform.Translate = [0.0, 0.0, 2.0 * r_max]
+    cd = simple.Show(lift, view)
+    cd.ColorArrayName = ["POINTS", ""]
+    cd.AmbientColor = cd.DiffuseColor = [0.0, 0.0, 0.0]
+    cd.LineWidth = 3.0
+    cd.RenderLinesAsTubes = 1
+
+    title = simple.Text(Text=f"{os.path.basename(run_dir)}  snapshot {k}  t = {t:.5g}  "
+                             f"{n_particles} grains, {n_shown} contacts")
+    tdp = simple.Show(title, view)
+    tdp.Color = [0, 0, 0]
+    tdp.FontSize = 14
+    tdp.WindowLocation = "Upper Center"
+
+    simple.Render(view)  # the first render resets the camera: set ours after it
+    # camera along -z, framing the grains (which stick out of the cell by at most a radius)
+    b = glyph.GetDataInformation().GetBounds()
+    cx, cy = 0.5 * (b[0] + b[1]), 0.5 * (b[2] + b[3])
+    scale = 0.55 * builtins.max(b[3] - b[2], (b[1] - b[0]) * h / (0.86 * w))
+    cx += 0.06 * w / h * 2.0 * scale   # leave the right side to the colour bar
+    view.CameraFocalPoint = [cx, cy, 0.0]
+    view.CameraPosition = [cx, cy, 10.0 * builtins.max(b[1] - b[0], b[3] - b[2])]
+    view.CameraViewUp = [0.0, 1.0, 0.0]
+    view.CameraParallelScale = scale
+    view.CameraParallelProjection = 1
+    simple.Render(view)
+    simple.SaveScreenshot(out, view, ImageResolution=[w, h])
+    gb = glyph.GetDataInformation().GetBounds()
+    report = {
+        "file": out, "reader": reader.GetXMLName(), "snapshot": k, "time": t, "snapshots": n,
+        "particles": n_particles, "contacts_in_block": n_block, "contacts_shown": n_shown,
+        "max_contact_length": max_len, "r_max": r_max, "r_mean": r_mean,
+        "glyph_bounds": list(gb),
+        "expected_glyph_bounds": [float((xyz[:, 0] - radius).min()), float((xyz[:, 0] + radius).max()),
+                                  float((xyz[:, 1] - radius).min()), float((xyz[:, 1] + radius).max())],
+        "normal_force_range": list(fr) if fr else None,
+    }
+    print(f"pv_render: wrote {out} (snapshot {k}, t = {t:.6g}, {n_particles} grains, {n_shown} contacts)")
+    if args.json:
+        print("PV_RENDER " + json.dumps(report))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

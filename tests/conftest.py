@@ -1,0 +1,47 @@
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from helpers import case_dict  # noqa: E402
+
+
+def make_packed(out, tilt=0.0, n=180):
+    """A jammed 2D packing (polydisperse disks, mu = 0.3) at p = 1e4 Pa from a stress-controlled
+    compression of a gas, in a cell tilted by `tilt`: (case, state, run folder)."""
+    from cdsim.config import case_from_dict
+    from cdsim.io.checkpoint import load_state
+    from cdsim.run import run_case
+
+    d = case_dict(
+        simulation={"dimension": 2, "dt": 1e-4, "seed": 7},
+        particles={"count": n, "density": 2600.0,
+                   "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
+        contact={"friction": 0.3},
+        solver={"tolerance": 1e-6, "max_iterations": 5000},
+        output={"log_every": 10},
+        stages=[{"name": "compress", "until": {"equilibrium": True, "max_time": 1.0},
+                 "control": {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}}],
+    )
+    import numpy as np
+
+    area = n * np.pi * (1e-3 ** 2 + 0.4e-3 ** 2 / 12) / 0.6
+    L = float(np.sqrt(area))
+    d["cell"] = {"h": [[L, tilt * L], [0.0, L]]}
+    case = case_from_dict(d)
+    res = run_case(case, out)
+    assert res.exit_code == 0, res.message
+    st, _ = load_state(out / "checkpoint.h5")
+    return case, st, out
+
+
+@pytest.fixture(scope="session")
+def packed_state(tmp_path_factory):
+    return make_packed(tmp_path_factory.mktemp("packed"))
+
+
+@pytest.fixture(scope="session")
+def packed_tilted(tmp_path_factory):
+    return make_packed(tmp_path_factory.mktemp("packed_tilted"), tilt=0.47)

@@ -1,0 +1,148 @@
+"""Stress, strain-rate and mixed control of the cell (seed §3.2, §4): the tests of issue 3."""
+
+
+import numpy as np
+import pandas as pd
+import pytest
+from helpers import case_dict
+
+from cdsim.config import CaseError, case_from_dict
+from cdsim.io.checkpoint import load_state
+from cdsim.run import run_case
+
+P0 = 1.0e4
+
+
+def from_packed(packed, tmp_path, stages, **sections):
+    """A case that starts from the session's jammed packing (its checkpoint), with new stages."""
+    base, _, run_dir = packed
+    sections = {"output": {"log_every": 1}, **sections}
+    d = case_dict(simulation={"dimension": 2, "dt": 1e-4, "seed": 7}, contact={"friction": 0.3},
+                  solver={"tolerance": 1e-4, "max_iterations": 5000}, **sections)
+    d["particles"] = {"from": str(run_dir / "checkpoint.h5")}
+    d["cell"] = {}
+    d["stages"] = stages
+    return case_from_dict(d)
+
+
+def test_isotropic_compression_of_a_gas_reaches_p0(packed_state):
+    case, st, run_dir = packed_state
+    log = pd.read_csv(run_dir / "log.csv")
+    end = log.iloc[-1]
+    assert end["stage_index"] == 0 and "equilibrium" in end["event"]
+    assert abs(end["p"] - P0) <= 0.01 * P0
+    assert abs(end["stress_xx"] - P0) <= 0.01 * P0
+    assert abs(end["stress_yy"] - P0) <= 0.01 * P0
+    assert abs(end["stress_xy"]) <= 0.01 * P0
+    # kinetic energy of translation negligible against the work scale p <d>^2 per grain
+    d = 2 * st.radius.mean()
+    ke_t = 0.5 * float((st.mass * (st.v ** 2).sum(1)).sum())
+    assert ke_t / st.n < 1e-7 * P0 * d ** 2
+    # the cell velocity decays to ~0: end rate vs the peak rate of the collapse
+    rates = log[["strain_rate_xx", "strain_rate_yy", "strain_rate_xy"]].abs()
+    assert rates.iloc[-1].max() < 1e-3 * rates.max().max()
+    # the gas really was compressed to a jammed packing
+    phi0 = np.pi * np.sum(st.radius ** 2) / np.linalg.det(st.h0_run)
+    assert phi0 < 0.62 and end["packing_fraction"] > 0.78
+    assert end["coordination"] > 2.8
+
+
+def test_biaxial_holds_sigma_xx(packed_state, tmp_path):
+    stages = [{"name": "biaxial", "until": {"strain_yy": -0.03},
+               "control": {"xx": {"stress": P0}, "yy": {"strain_rate": -0.5}, "xy": {"strain_rate": 0.0}}}]
+    case = from_packed(packed_state, tmp_path, stages)
+    res = run_case(case, tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    log = pd.read_csv(tmp_path / "run" / "log.csv")
+    assert log["stage_strain_yy"].iloc[-1] <= -0.03
+    dev = (log["stress_xx"] - P0).abs() / P0
+    assert dev.max() <= 0.02, dev.max()
+    # the strained direction carries the deviatoric load: sigma_yy > sigma_xx once the test is loaded
+    assert log["stress_yy"].iloc[-20:].mean() > 1.2 * P0
+
+
+def test_simple_shear_through_remaps(packed_state, tmp_path):
+    stages = [{"name": "shear", "until": {"strain_xy": 5.0},
+               "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": P0}, "xy": {"strain_rate": 10.0}}}]
+    case = from_packed(packed_state, tmp_path, stages, output={"log_every": 1, "snapshot_every": 2000})
+    res = run_case(case, tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    log = pd.read_csv(tmp_path / "run" / "log.csv")
+    st, _ = load_state(tmp_path / "run" / "checkpoint.h5")
+    n0 = packed_state[1].n
+    # no particle lost or duplicated; all in the cell
+    assert st.n == n0 and sorted(st.ids.tolist()) == list(range(n0))
+    assert np.all((st.s >= 0) & (st.s < 1))
+    remaps = log.index[log["event"].fillna("").str.contains("remap")]
+    assert len(remaps) >= 5  # tilts kept in [-1/2, 1/2]: a remap at strains 0.5, 1.5, ... 4.5
+    assert log["strain_xy"].iloc[-1] >= 5.0
+    assert (log["h_xy"].abs() / log["h_xx"] <= 0.5 + 1e-9).all()
+    # the stress curve has no jump at a remap beyond its ordinary step-to-step fluctuation
+    for c in ("stress_xx", "stress_yy", "stress_xy", "coordination"):
+        jumps = log[c].diff().abs()
+        ordinary = np.percentile(jumps.iloc[100:].dropna(), 99.9)
+        at_remap = jumps.loc[remaps].max()
+        assert at_remap <= ordinary, (c, at_remap, ordinary)
+    # the imposed normal stress holds on average (after the start-up transient)
+    steady = log.iloc[len(log) // 10:]
+    assert abs(steady["stress_yy"].mean() - P0) <= 0.02 * P0
+    # and the material resists shear: mobilised friction in the usual range for mu = 0.3
+    assert 0.1 < -steady["stress_xy"].mean() / steady["stress_yy"].mean() < 0.5
+
+
+@pytest.mark.parametrize("which", ["shear", "iso"])
+def test_energy_bookkeeping(packed_state, tmp_path, which):
+    """Over a stage: work of the imposed stresses and strain rates = change of kinetic energy (grains and
+    cell) + frictional + inelastic dissipation + the numerical damping of the implicit cell update."""
+    if which == "shear":
+        stages = [{"name": "shear", "until": {"strain_xy": 0.3},
+                   "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": P0}, "xy": {"strain_rate": 5.0}}}]
+        case = from_packed(packed_state, tmp_path, stages)
+    else:
+        # decompression-recompression: the cell first expands against a lower target, then recompresses
+        stages = [{"name": "unload", "until": {"steps": 300},
+                   "control": {"xx": {"stress": 0.2 * P0}, "yy": {"stress": 0.2 * P0}, "xy": {"stress": 0.0}}},
+                  {"name": "reload", "until": {"steps": 600},
+                   "control": {"xx": {"stress": P0}, "yy": {"stress": 2 * P0}, "xy": {"stress": 0.1 * P0}}}]
+        case = from_packed(packed_state, tmp_path, stages)
+    res = run_case(case, tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    log = pd.read_csv(tmp_path / "run" / "log.csv")
+    s0 = packed_state[1]
+    m_h = s0.cell_mass
+    for stage, g in log.groupby("stage_index"):
+        end = g.iloc[-1]
+        work = end["work_stress"] + end["work_strain"]
+        diss = end["dissipation_friction"] + end["dissipation_inelastic"] + end["dissipation_cell"]
+        stress_comps = [c for c, v in case.stages[stage].control.items() if hasattr(v, "stress")]
+        # kinetic energies at the stage start: grains (translation + rotation) and the cell's
+        # stress-controlled components, from the packed state or the last row of the previous stage
+        if stage == 0:
+            ke0 = 0.5 * float((s0.mass * (s0.v ** 2).sum(1)).sum() + (s0.inertia * s0.w ** 2).sum())
+            hd = {"xx": s0.hdot[0, 0], "yy": s0.hdot[1, 1], "xy": s0.hdot[0, 1]}
+        else:
+            prev = log[log["stage_index"] == stage - 1].iloc[-1]
+            ke0 = prev["kinetic_energy"]
+            hd = {"xx": prev["strain_rate_xx"] * prev["h_xx"], "yy": prev["strain_rate_yy"] * prev["h_yy"],
+                  "xy": prev["strain_rate_xy"] * prev["h_yy"]}
+        kc0 = 0.5 * m_h * sum(hd[c] ** 2 for c in stress_comps)
+        dke = end["kinetic_energy"] + end["cell_kinetic_energy"] - ke0 - kc0
+        assert abs(work) > 0
+        assert diss >= 0
+        err = abs(work - (dke + diss))
+        # O(dt^2) terms of the explicit kinetic moment and of the SLLOD frame term remain (module doc)
+        assert err <= 2e-3 * (abs(work) + diss), (stage, work, dke, diss, err)
+
+
+@pytest.mark.parametrize("control,where,words", [
+    ({"xx": {"stress": 1.0, "strain_rate": 0.1}, "yy": {"stress": 1.0}, "xy": {"stress": 0.0}},
+     "stages.0.control.xx", "both"),
+    ({"xx": {"stress": 1.0}, "yy": {"stress": 1.0}, "xy": {"stress": 0.0}, "yx": {"stress": 0.0}},
+     "stages.0.control.yx", "lower-triangular"),
+    ({"xx": {"stress": 1.0}, "yy": {"stress": 1.0}}, "stages.0.control.xy", "missing"),
+])
+def test_wrong_controls_are_refused_with_their_key(control, where, words):
+    d = case_dict(stages=[{"until": {"steps": 1}, "control": control}])
+    with pytest.raises(CaseError) as e:
+        case_from_dict(d)
+    assert any(p == where and words in m for p, m in e.value.problems), e.value.problems
