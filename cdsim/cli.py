@@ -79,6 +79,7 @@ def run(case: Path = typer.Argument(..., help="case file (TOML)"),
     out = output if output is not None else Path(c.output.directory or f"runs/{case.stem}")
     try:
         res = run_case(c, out, overwrite=overwrite, quiet=quiet, case_source=str(case), base_dir=case.parent,
+                       overrides=set_ or [],
                        progress=not quiet and not json_out)
     except RunInputError as e:
         _fail_input([("", str(e))])

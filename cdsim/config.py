@@ -322,7 +322,7 @@ class Until(_Model):
         0.005, description="equilibrium: |sigma_kl - target| <= this x p_ref on every stress-controlled kl"
     )
     kinetic_tolerance: PositiveFloat = Field(
-        1.0e-7, description="equilibrium: kinetic energy per grain <= this x p_ref x <d>^dim"
+        1.0e-6, description="equilibrium: translational kinetic energy per grain <= this x p_ref x <d>^dim"
     )
     hold_steps: Annotated[int, Field(ge=1)] = Field(50, description="equilibrium must hold this many steps")
 

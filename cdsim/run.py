@@ -133,7 +133,8 @@ class Run:
     """One run of a case into a run folder (``run_case`` is the function to call)."""
 
     def __init__(self, case: Case, out_dir: Path, *, quiet: bool = True, case_source: str = "",
-                 base_dir: Path | None = None, progress: bool = False, resume_state: SimState | None = None):
+                 base_dir: Path | None = None, progress: bool = False, resume_state: SimState | None = None,
+                 overrides: list[str] | None = None, history: dict | None = None):
         self.case = case
         self.out = Path(out_dir)
         self.quiet = quiet
@@ -142,12 +143,21 @@ class Run:
         self.base_dir = base_dir
         self.dim = case.dim
         self.resume_state = resume_state
-        self.stage_results: list[StageResult] = []
         self.t_start = time.perf_counter()
         self.jit_s = 0.0
-        self.events: list[str] = []
         self.last_report: StepReport | None = None
         self.unconverged = 0
+        self.overrides = list(overrides or [])
+        history = history or {}
+        self.started = history.get("started") or _now()
+        self.resumes = int(history.get("resumes", -1)) + 1 if history else 0
+        self.sim_s_before = float(history.get("simulation_s", 0.0))
+        self.stage_results = [StageResult(**r) for r in history.get("stages", [])]
+        if self.stage_results and self.stage_results[-1].end_reason == "interrupted":
+            self.stage_results.pop()  # the resumed stage is reported once, when it really ends
+        self.events = list(history.get("events", []))
+        if history and not self.overrides:
+            self.overrides = list(history.get("overrides", []))
 
     # ------------------------------------------------------------------ helpers
     def _strain(self, st: SimState, ref: np.ndarray) -> dict:
@@ -201,10 +211,19 @@ class Run:
         self.snaps.write(step=st.step, time=st.time, stage=stage_index, positions=pos, radius=st.radius,
                          velocity=st.v, angular_velocity=st.w, ids=st.ids, contact_a=a, contact_b=b,
                          normal_force=pairs.Pn[sel] / dt, tangential_force=pairs.Pt[sel] / dt,
-                         particle_i=st.ids[pi], particle_j=st.ids[pj], h=h)
+                         particle_i=st.ids[pi], particle_j=st.ids[pj], h=h, mass=st.mass, hdot=st.hdot)
+
+    def _history(self) -> dict:
+        """What summary.json reports about the whole run, kept in the checkpoint across resumes."""
+        now = time.perf_counter()
+        return {"stages": [r.__dict__ for r in self.stage_results], "events": self.events,
+                "started": self.started, "resumes": self.resumes,
+                "simulation_s": self.sim_s_before + (now - self.t_sim if hasattr(self, "t_sim") else 0.0),
+                "overrides": self.overrides}
 
     def _checkpoint(self, st: SimState) -> None:
-        save_state(st, self.out / "checkpoint.h5", case_toml=self.case_toml)
+        save_state(st, self.out / "checkpoint.h5", case_toml=self.case_toml,
+                   extra={"run_history": json.dumps(self._history(), default=_json_default)})
 
     def _guard(self, st: SimState, rep: StepReport) -> None:
         rmin = float(st.radius.min())
@@ -224,14 +243,50 @@ class Run:
 
     # ------------------------------------------------------------------ the loop
     def execute(self) -> RunResult:
-        case = self.case
-        dim = self.dim
-        out = self.out
+        """Set up, run every stage, write summary.json; never raises for a failing run (see exit codes)."""
+        status, code, message = "completed", EXIT_OK, ""
+        st = self.resume_state
+        self.log = self.snaps = None
+        progress = None
+        # signals are caught from the very start: a SIGTERM while the sample is generated or the
+        # kernels compile still ends in a clean stop with a summary
+        with _Signals() as sig:
+            try:
+                st = self._setup()
+                progress = _Progress(self) if self.progress else None
+                if sig.received is None:
+                    code, status, message = self._stages(st, sig, progress)
+                else:
+                    self._checkpoint(st)
+                    code, status, message = self._interrupted(sig, st)
+            except (RunFailure, CellTooSmallError) as e:
+                status, code, message = "failed", EXIT_FAILURE, str(e)
+            except Exception as e:  # an unexpected error: still a summary, and the traceback on disk
+                import traceback
+
+                (self.out / "error.txt").write_text(traceback.format_exc(), encoding="utf-8")
+                status, code = "failed", EXIT_FAILURE
+                message = f"internal error {e.__class__.__name__}: {e} (traceback in error.txt)"
+            finally:
+                if progress:
+                    progress.close()
+                for w in (self.log, self.snaps):
+                    if w is not None:
+                        w.close()
+        summary = self._summary(st, status, code, message)
+        _write_json_atomic(self.out / "summary.json", summary)
+        return RunResult(code, status, message, self.out, summary)
+
+    def _setup(self) -> SimState:
+        case, dim, out = self.case, self.dim, self.out
         resuming = self.resume_state is not None
         if not resuming:
-            header = (f"# resolved by cdsim {__version__} from {self.case_source or '<memory>'}: "
-                      "every default made explicit\n")
-            dump_resolved(case, out / "case.toml", header)
+            ov = "".join(f"\n#   --set {o}" for o in self.overrides)
+            header = (f"# resolved by cdsim {__version__} from {self.case_source or '<memory>'}: every default "
+                      f"made explicit{' (overrides:' + ov + ')' if ov else ''}\n")
+            # the resolved case records where the run really went (-o overrides output.directory)
+            resolved = case.model_copy(update={"output": case.output.model_copy(update={"directory": str(out)})})
+            dump_resolved(resolved, out / "case.toml", header)
         self.case_toml = (out / "case.toml").read_text(encoding="utf-8")
         st = self.resume_state if resuming else initial_state(case, self.base_dir)
         from cdsim.warmup import warmup
@@ -244,24 +299,15 @@ class Run:
         from cdsim.io.snapshots import SnapshotWriter
 
         self.snaps = SnapshotWriter(out, dim, resume_after_step=resume_after)
-        status, code, message = "completed", EXIT_OK, ""
-        progress = _Progress(self) if self.progress else None
-        try:
-            with _Signals() as sig:
-                if not resuming:
-                    self._snapshot(st, 0)
-                    st.ke_run0 = 0.0
-                code, status, message = self._stages(st, sig, progress)
-        except (RunFailure, CellTooSmallError) as e:
-            status, code, message = "failed", EXIT_FAILURE, str(e)
-        finally:
-            if progress:
-                progress.close()
-            self.log.close()
-            self.snaps.close()
-        summary = self._summary(st, status, code, message)
-        _write_json_atomic(out / "summary.json", summary)
-        return RunResult(code, status, message, out, summary)
+        if not resuming:
+            self._snapshot(st, 0)
+        return st
+
+    def _interrupted(self, sig: _Signals, st: SimState) -> tuple[int, str, str]:
+        signum = sig.received
+        return EXIT_SIGNAL.get(signum, 130), "interrupted", (
+            f"stopped by signal {signal.Signals(signum).name} after step {st.step}; "
+            f"resume with: cdsim resume {self.out}")
 
     def _stages(self, st: SimState, sig: _Signals, progress) -> tuple[int, str, str]:
         case = self.case
@@ -351,10 +397,7 @@ class Run:
             self.stage_results.append(res)
             if reason == "interrupted":
                 self._checkpoint(st)
-                signum = sig.received
-                return EXIT_SIGNAL.get(signum, 130), "interrupted", (
-                    f"stopped by signal {signal.Signals(signum).name} after step {st.step}; "
-                    "resume with: cdsim resume " + str(self.out))
+                return self._interrupted(sig, st)
             if reason == "limit":
                 limit_hit.append(res.name)
                 self.events.append(f"stage '{res.name}' reached its safety limit at step {st.step}")
@@ -382,10 +425,15 @@ class Run:
         kt, kr, _, _ = kinetic_sums(st.v, st.w, st.mass, st.inertia, K)
         st.ke_stage0 = float(kt + kr + control.cell_kinetic_energy(st.hdot))
 
-    def _summary(self, st: SimState, status: str, code: int, message: str) -> dict:
+    def _summary(self, st: SimState | None, status: str, code: int, message: str) -> dict:
         rep = self.last_report
         now = time.perf_counter()
         final = {}
+        if st is None:  # failed before a state existed
+            return {"schema": "cdsim-summary/1", "cdsim_version": __version__, "case": self.case_source,
+                    "run_dir": str(self.out), "status": status, "exit_code": code, "message": message,
+                    "overrides": self.overrides, "started": self.started, "finished": _now(),
+                    "hostname": platform.node(), "stages": [], "final": {}, "timings": {"jit_s": self.jit_s}}
         if rep is not None:
             sym = 0.5 * (rep.sigma + rep.sigma.T)
             p, q = stress_invariants(rep.sigma)
@@ -398,7 +446,7 @@ class Run:
             }
         final["h"] = st.h.tolist()
         final["strain"] = self._strain(st, st.h0_run)
-        sim_s = now - getattr(self, "t_sim", now)
+        sim_s = self.sim_s_before + (now - getattr(self, "t_sim", now))
         import h5py
         import numba
 
@@ -410,6 +458,11 @@ class Run:
             "status": status,
             "exit_code": code,
             "message": message,
+            "overrides": self.overrides,
+            "started": self.started,
+            "finished": _now(),
+            "hostname": platform.node(),
+            "resumes": self.resumes,
             "events": self.events,
             "dimension": self.dim,
             "n_particles": int(st.n),
@@ -453,6 +506,12 @@ def _equilibrium(rep: StepReport, control: CellControl, u, st: SimState, pref: f
             return False
     dmean = 2.0 * float(st.radius.mean())
     return rep.translational_energy / st.n <= u.kinetic_tolerance * p_ref * dmean ** st.dim
+
+
+def _now() -> str:
+    import datetime
+
+    return datetime.datetime.now(datetime.timezone.utc).astimezone().isoformat(timespec="seconds")
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:
@@ -518,11 +577,14 @@ class _Progress:
 
 
 def run_case(case: Case, out_dir: str | os.PathLike, *, overwrite: bool = False, quiet: bool = True,
-             case_source: str = "", base_dir: Path | None = None, progress: bool = False) -> RunResult:
-    """Run ``case`` into ``out_dir`` (created). Raises RunInputError for bad input (exit code 2)."""
+             case_source: str = "", base_dir: Path | None = None, progress: bool = False,
+             overrides: list[str] | None = None) -> RunResult:
+    """Run ``case`` into ``out_dir`` (created). Raises RunInputError for bad input (exit code 2).
+    ``overrides`` (the --set strings that produced ``case``) are recorded in case.toml and summary.json."""
     out = Path(out_dir)
     prepare_run_dir(out, overwrite)
-    return Run(case, out, quiet=quiet, case_source=case_source, base_dir=base_dir, progress=progress).execute()
+    return Run(case, out, quiet=quiet, case_source=case_source, base_dir=base_dir, progress=progress,
+               overrides=overrides).execute()
 
 
 def resume_run(run_dir: str | os.PathLike, *, progress: bool = False) -> RunResult:
@@ -538,12 +600,21 @@ def resume_run(run_dir: str | os.PathLike, *, progress: bool = False) -> RunResu
     except CaseError as e:
         raise RunInputError(f"{out / 'case.toml'}: {e}") from None
     try:
-        st, _ = load_state(out / "checkpoint.h5")
+        st, attrs = load_state(out / "checkpoint.h5")
     except NotAStateError as e:
         raise RunInputError(f"cannot resume: {e}") from None
     if st.stage >= len(case.stages):
         raise RunInputError(f"{out}: the run already finished all its stages")
-    return Run(case, out, case_source=str(out / "case.toml"), progress=progress, resume_state=st).execute()
+    history = json.loads(attrs.get("run_history", "{}") or "{}")
+    prev = {}
+    if (out / "summary.json").exists():
+        try:
+            prev = json.loads((out / "summary.json").read_text())
+        except ValueError:
+            prev = {}
+    source = prev.get("case") or str(out / "case.toml")
+    return Run(case, out, case_source=source, progress=progress, resume_state=st,
+               history=history or {"resumes": 0}).execute()
 
 
 def print_summary(result: RunResult, file=sys.stdout) -> None:

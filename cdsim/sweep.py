@@ -544,7 +544,7 @@ def run_point(task: dict) -> dict:
         if res is None:
             case = case_from_dict(task["data"])
             res = run_case(case, out, overwrite=True, quiet=True, case_source=task["source"],
-                           base_dir=Path(task["base_dir"]))
+                           base_dir=Path(task["base_dir"]), overrides=task.get("overrides"))
         return {"exit_code": res.exit_code, "status": res.status, "message": res.message, "summary": res.summary,
                 "wall_s": time.perf_counter() - t0}
     except Exception as e:  # noqa: BLE001 - one bad point must not stop the sweep: record it
@@ -858,7 +858,8 @@ def run_sweep(path: str | os.PathLike, *, overrides: list[str] | tuple = (), out
         warm = time.perf_counter() - tw
         echo(f"numba kernels ready in {warm:.2f} s (this process; the workers load them from the cache)")
         tasks = [dict(index=pt.index, name=pt.name, run_dir=str(pt.run_dir.resolve()), action=pt.action,
-                      data=pt.data, source=_case_source(sweep, pt), base_dir=str(sweep.base.parent.resolve()))
+                      data=pt.data, source=_case_source(sweep, pt), base_dir=str(sweep.base.parent.resolve()),
+                      overrides=list(pt.overrides))
                  for pt in todo]
         by_index = {pt.index: pt for pt in sweep.points}
         state = {"done": 0, "last_write": time.perf_counter()}

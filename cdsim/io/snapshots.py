@@ -24,10 +24,14 @@ Layout of the snapshot files in a run folder (a user-facing contract; ``FORMAT_V
   j's periodic image: a contact across the boundary is a short segment sticking out of the cell),
   ``connectivity`` (nc, 2) int64 = [[0, 1], [2, 3], ...], ``normal_force`` (nc,),
   ``tangential_force`` (nc,) in 2D / (nc, 3) in 3D, ``particle_i``, ``particle_j`` (nc,) int64
-  particle ids. nc may be 0 (all datasets then have a zero-length first axis).
+  particle ids. nc may be 0 (all datasets then have a zero-length first axis). Forces are those
+  that i exerts on j [N; per unit thickness in 2D], averaged over the step: normal along
+  n = (b - a)/|b - a| (repulsive > 0), tangential along t = (-n_y, n_x) in 2D. cdsim runs store the
+  force-bearing contacts (normal_force > 0) only.
 - ``/cell``: ``points`` (2^d, 3) the cell corners (z = 0 in 2D), ordered in Gray code so that in
   2D they are 0, a1, a1 + a2, a2; ``connectivity`` (d 2^(d-1), 2) int64, the cell edges;
-  ``h`` (d, d) the cell matrix whose COLUMNS are the basis vectors a_1..a_d.
+  ``h`` (d, d) the cell matrix whose COLUMNS are the basis vectors a_1..a_d; ``hdot`` (d, d) its
+  velocity (when given; cdsim runs always do): the affine velocity of a point r is hdot h^-1 r.
 - All floats are float64, all integers int64.
 
 ``snapshots.h5`` (the master)
@@ -117,6 +121,8 @@ class _Frame:
     n_contacts: int
     n_corners: int
     n_edges: int
+    has_mass: bool = False
+    has_hdot: bool = False
 
 
 # --------------------------------------------------------------------------- file helpers
@@ -306,6 +312,7 @@ def _frame_xml(frame: _Frame, dim: int) -> str:
             "angular_velocity", "Vector", "Node", (n, 3), False, f"{f}:/particles/angular_velocity", i5
         ),
         _attribute("id", "Scalar", "Node", (n,), True, f"{f}:/particles/id", i5),
+        _attribute("mass", "Scalar", "Node", (n,), False, f"{f}:/particles/mass", i5) if frame.has_mass else "",
         f"{i4}</Grid>\n",
         # contacts
         f'{i4}<Grid Name="contacts" GridType="Uniform">\n',
@@ -322,6 +329,7 @@ def _frame_xml(frame: _Frame, dim: int) -> str:
         _data_item((frame.n_corners, 3), False, f"{f}:/cell/points", i5 + "  "),
         f"{i5}</Geometry>\n",
         _attribute("h", "Matrix", "Grid", (dim, dim), False, f"{f}:/cell/h", i5),
+        _attribute("hdot", "Matrix", "Grid", (dim, dim), False, f"{f}:/cell/hdot", i5) if frame.has_hdot else "",
         f"{i4}</Grid>\n",
         f"{i3}</Grid>\n",
     ]
@@ -397,6 +405,8 @@ class SnapshotWriter:
         particle_i,
         particle_j,
         h,
+        mass=None,
+        hdot=None,
     ) -> None:
         """Append one frame and rewrite both indexes atomically.
 
@@ -406,8 +416,8 @@ class SnapshotWriter:
         ``contact_a``, ``contact_b`` (nc, d): the two end points of each contact line (centre of
         i, and centre of i + branch vector = centre of j's periodic image); ``normal_force`` (nc,);
         ``tangential_force`` (nc,) in 2D or (nc, 3) in 3D; ``particle_i``, ``particle_j`` (nc,)
-        int ids; ``h`` (d, d) cell matrix, columns = basis vectors. ``step`` must increase from
-        frame to frame.
+        int ids; ``h`` (d, d) cell matrix, columns = basis vectors; optional ``mass`` (N,) and
+        ``hdot`` (d, d) cell velocity (written when given). ``step`` must increase from frame to frame.
         """
         if self._closed:
             raise ValueError("write() on a closed SnapshotWriter")
@@ -443,6 +453,8 @@ class SnapshotWriter:
         ci = _as_array("particle_i", particle_i, (nc,), integer=True)
         cj = _as_array("particle_j", particle_j, (nc,), integer=True)
         hm = _as_array("h", h, (d, d))
+        ms = None if mass is None else _as_array("mass", mass, (n,))
+        hd = None if hdot is None else _as_array("hdot", hdot, (d, d))
         corners, edges = _cell_geometry(hm)
 
         index = len(self._frames)
@@ -465,6 +477,8 @@ class SnapshotWriter:
             g["velocity"] = _pad3(vel)
             g["angular_velocity"] = omega
             g["id"] = pid
+            if ms is not None:
+                g["mass"] = ms
             g["connectivity"] = np.arange(n, dtype=np.int64).reshape(n, 1)
             g = f.create_group("contacts")
             points = np.empty((2 * nc, 3))
@@ -480,9 +494,12 @@ class SnapshotWriter:
             g["points"] = _pad3(corners)
             g["connectivity"] = edges
             g["h"] = hm
+            if hd is not None:
+                g["hdot"] = hd
         _commit(tmp, final)
 
-        frame = _Frame(index, step, time, stage, n, nc, corners.shape[0], edges.shape[0])
+        frame = _Frame(index, step, time, stage, n, nc, corners.shape[0], edges.shape[0], ms is not None,
+                       hd is not None)
         frames = [*self._frames, frame]
         xml = [*self._xml, _frame_xml(frame, d)]
         self._write_indexes(frames, xml)
@@ -542,6 +559,8 @@ class SnapshotWriter:
                             int(a["n_contacts"]),
                             f["cell/points"].shape[0],
                             f["cell/connectivity"].shape[0],
+                            "mass" in f["particles"],
+                            "hdot" in f["cell"],
                         )
                     )
             except (OSError, KeyError) as e:
@@ -665,4 +684,8 @@ def read_snapshots(run_dir: str | Path) -> list[dict]:
                     "h": f["cell/h"][()],
                 }
             )
+            if "mass" in p:
+                out[-1]["mass"] = p["mass"][()]
+            if "hdot" in f["cell"]:
+                out[-1]["hdot"] = f["cell/hdot"][()]
     return out
