@@ -61,7 +61,8 @@ class CaseError(Exception):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    # strict: TOML has real types, so "0.3" for a number or "yes" for a boolean is a user error
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, strict=True)
 
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -151,7 +152,8 @@ class Particles(_Model):
     )
     from_: str | None = Field(None, alias="from", description="path of a cdsim checkpoint.h5 to start from")
 
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True, validate_default=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True, validate_default=True,
+                              strict=True)
 
     @model_validator(mode="after")
     def _either_generated_or_loaded(self):
@@ -210,7 +212,7 @@ class Detection(_Model):
     """[detection]: Verlet list skin and the solver's alert distance."""
 
     margin: Literal["auto"] | NonNegFloat = Field(
-        "auto", description="Verlet skin [m]; auto = 0.4 x mean radius"
+        "auto", description="Verlet skin [m]; auto = 0.5 x mean radius"
     )
     alert: Literal["auto"] | NonNegFloat = Field(
         "auto",
@@ -442,6 +444,10 @@ def _check_until(st: Stage, where: str, comps) -> list[tuple[str, str]]:
     if not (any(c is not None for c in conds) or strains or u.equilibrium):
         return [(f"{where}.until", "no end condition: give time, steps, strain_<kl>, or equilibrium "
                                    "(with max_time or max_steps)")]
+    if not (u.time is not None or u.steps is not None or strains or u.equilibrium):
+        return [(f"{where}.until", "only a safety limit (max_time / max_steps) is given: reaching it reports a "
+                                   "stage that missed its condition (exit 3); use time = ... or steps = ... for a "
+                                   "stage of fixed length")]
     needs_limit = []
     if u.equilibrium:
         needs_limit.append("equilibrium")

@@ -56,7 +56,7 @@ def log_columns(dim: int) -> list[str]:
     cols += [f"stress_{c}" for c in comps] + ["p", "q", "q_over_p"]
     cols += ["packing_fraction", "coordination", "n_contacts", "n_active", "n_sliding", "iterations",
              "converged", "unconverged_steps", "residual", "residual_max", "max_overlap", "kinetic_energy",
-             "cell_kinetic_energy"]
+             "translational_energy", "cell_kinetic_energy"]
     cols += [f"h_{c}" for c in comps] + [f"strain_rate_{c}" for c in comps]
     cols += ["rate_limited", "remaps", "rebuilds", "work_stress", "work_strain", "dissipation_friction",
              "dissipation_inelastic", "dissipation_cell", "wall_time", "event"]
@@ -185,7 +185,8 @@ class Run:
                    n_contacts=rep.n_contacts, n_active=rep.n_active, n_sliding=rep.n_sliding,
                    iterations=rep.iterations, converged=rep.converged, unconverged_steps=self.unconverged,
                    residual=rep.residual, residual_max=rep.residual_max, max_overlap=rep.max_overlap,
-                   kinetic_energy=rep.kinetic_energy, cell_kinetic_energy=rep.cell_kinetic_energy,
+                   kinetic_energy=rep.kinetic_energy, translational_energy=rep.translational_energy,
+                   cell_kinetic_energy=rep.cell_kinetic_energy,
                    rate_limited=rep.rate_limited, remaps=st.n_remaps, rebuilds=st.n_rebuilds,
                    wall_time=time.perf_counter() - self.t_start, event=event)
         row.update(st.energy_stage.as_dict())
@@ -286,6 +287,11 @@ class Run:
                       f"made explicit{' (overrides:' + ov + ')' if ov else ''}\n")
             # the resolved case records where the run really went (-o overrides output.directory)
             resolved = case.model_copy(update={"output": case.output.model_copy(update={"directory": str(out)})})
+            if case.particles.from_ is not None:  # an absolute path: the resolved case runs from anywhere
+                from cdsim.initial import resolve_from_path
+
+                src = str(resolve_from_path(case, self.base_dir).resolve())
+                resolved = resolved.model_copy(update={"particles": case.particles.model_copy(update={"from_": src})})
             dump_resolved(resolved, out / "case.toml", header)
         self.case_toml = (out / "case.toml").read_text(encoding="utf-8")
         st = self.resume_state if resuming else initial_state(case, self.base_dir)
@@ -331,9 +337,11 @@ class Run:
                 self._stage_ke0(st, control)
             res = StageResult(k, case.stage_name(k))
             log_every = stage.log_every or case.output.log_every
-            snap_every = stage.snapshot_every if stage.snapshot_every is not None else case.output.snapshot_every
-            snap_strain = (stage.snapshot_every_strain if stage.snapshot_every_strain is not None
-                           else case.output.snapshot_every_strain)
+            # a stage that sets a snapshot cadence replaces the global one (both keys)
+            if stage.snapshot_every is not None or stage.snapshot_every_strain is not None:
+                snap_every, snap_strain = stage.snapshot_every, stage.snapshot_every_strain
+            else:
+                snap_every, snap_strain = case.output.snapshot_every, case.output.snapshot_every_strain
             ck_every = case.output.checkpoint_every
             u = stage.until
             targets = u.strains()
@@ -413,6 +421,8 @@ class Run:
             st.stage = k + 1
             st.stage_step = 0
             self._checkpoint(st)
+        # over the whole run, resumed parts included
+        limit_hit = [r.name for r in self.stage_results if r.end_reason == "limit"]
         if limit_hit:
             return EXIT_LIMIT, "limit_reached", (
                 "stage(s) " + ", ".join(f"'{n}'" for n in limit_hit) + " reached their safety limit")
@@ -483,17 +493,20 @@ class Run:
 
 
 def _pressure_scale(control: CellControl) -> float:
-    diag = [control.target[k, l] for k, l in control.stress_comps if k == l]
-    if diag:
-        return float(max(np.mean(np.abs(diag)), 1e-300))
-    offd = [abs(control.target[k, l]) for k, l in control.stress_comps]
+    """p_ref of the equilibrium rule: the mean |target| of the stress-controlled diagonal components, else
+    the largest |off-diagonal target|; 0 when there is none (the rule then uses the current |p|)."""
+    diag = [abs(control.target[k, l]) for k, l in control.stress_comps if k == l]
+    if diag and max(diag) > 0:
+        return float(np.mean(diag))
+    offd = [abs(control.target[k, l]) for k, l in control.stress_comps if k != l]
     return float(max(offd)) if offd and max(offd) > 0 else 0.0
 
 
 def _equilibrium(rep: StepReport, control: CellControl, u, st: SimState, pref: float, stepper: Stepper) -> bool:
     """Documented rule: every stress-controlled sigma_kl within stress_tolerance * p_ref of its target,
-    and translational kinetic energy per grain <= kinetic_tolerance * p_ref * <d>^dim (p_ref: mean diagonal
-    target, or the current mean stress when no diagonal component is stress-controlled). Rotation is left
+    and translational kinetic energy per grain <= kinetic_tolerance * p_ref * <d>^dim (p_ref: see
+    _pressure_scale; the current |p| when it is 0). sigma_kl is the component the cell equation drives
+    (the kl entry of the non-symmetrised moment, = the symmetric one at rest). Rotation is left
     out: a rattler keeps its spin forever in CD (no contact, no rolling resistance) without any bearing
     on the mechanical equilibrium of the packing."""
     p_ref = pref

@@ -1,4 +1,4 @@
-"""One Contact Dynamics time step in a periodic, dynamic cell (the data flow of docs/architecture).
+"""One Contact Dynamics time step in a periodic, dynamic cell.
 
     1. cell rates: strain-controlled hdot imposed; stress-controlled hdot predicted from the kinetic
        moment and the target (the contact part is added inside the sweep, step 5)
@@ -199,7 +199,7 @@ class Stepper:
         else:
             residual = 0.0 if res_sq == 0.0 else float("inf")
             residual_max = residual
-        # ---- energy terms of this step (see docs/physics.md, "Energy bookkeeping")
+        # ---- energy terms of this step (README, "Energy bookkeeping"; cdsim/control.py)
         jump = delta_kinetic(st.v, st.w, self.v_free, self.w_free, st.mass, st.inertia)
         d_total = -sum_pu + jump
         M_int = Mc / dt + K0

@@ -22,7 +22,7 @@ def make_packed(out, tilt=0.0, n=180):
         contact={"friction": 0.3},
         solver={"tolerance": 1e-6, "max_iterations": 5000},
         output={"log_every": 10},
-        stages=[{"name": "compress", "until": {"equilibrium": True, "max_time": 1.0},
+        stages=[{"name": "compress", "until": {"equilibrium": True, "max_time": 1.0, "kinetic_tolerance": 1e-8},
                  "control": {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}}],
     )
     import numpy as np

@@ -78,9 +78,11 @@ def test_simple_shear_through_remaps(packed_state, tmp_path):
     assert log["strain_xy"].iloc[-1] >= 5.0
     assert (log["h_xy"].abs() / log["h_xx"] <= 0.5 + 1e-9).all()
     # the stress curve has no jump at a remap beyond its ordinary step-to-step fluctuation
+    # (the exact invariance of a remapped step is tested in test_kinematics.py; here over a long run: the
+    # change across a remap step is within the range of the changes across the other steps)
     for c in ("stress_xx", "stress_yy", "stress_xy", "coordination"):
         jumps = log[c].diff().abs()
-        ordinary = np.percentile(jumps.iloc[100:].dropna(), 99.9)
+        ordinary = jumps.iloc[100:].drop(index=remaps, errors="ignore").max()
         at_remap = jumps.loc[remaps].max()
         assert at_remap <= ordinary, (c, at_remap, ordinary)
     # the imposed normal stress holds on average (after the start-up transient)

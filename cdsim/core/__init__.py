@@ -5,7 +5,7 @@ Contract (checked by tests/test_architecture.py): nothing in ``cdsim.core`` impo
 named in the first line of their docstring, and return counts, flags or residuals. They never
 allocate per step in the sweep and never raise on capacity (the Python layer regrows and retries).
 
-All jit options live here (rule 9 of docs/architecture):
+All jit options live here:
 - ``CDSIM_NUMBA_CACHE`` (default ``1``): on-disk cache of compiled kernels (``cache=True``). The cache
   lives beside the sources in ``__pycache__``; ``cdsim warmup`` fills it once before a parallel batch.
 - fastmath is OFF everywhere: the Gauss-Seidel sweep relies on exact IEEE comparisons

@@ -31,7 +31,7 @@ Contact law per contact (seed §2.1 with the predicted-gap unilateral condition 
 Exact local solution (seed §2.3, eqs. 25-26 with W_nt = 0): with the current velocities,
   Pn <- max(0, Pn - (u_n - c)/W_nn);  Pt <- clip(Pt - (u_t + c_t)/W_tt, -mu Pn, mu Pn).
 The cell's stress-controlled components are one more body in the sweep (seed §4, eqs. 60-66): a change
-dP of a contact's impulse changes  hdot_kl  by  dP_k J_kl / m_h  (J: see cell_coupling in cdsim/control.py;
+dP of a contact's impulse changes  hdot_kl  by  dP_k J_kl / m_h  (J: see the module docstring of cdsim/control.py;
 J = ds for the usual controls), which changes the affine term hdot ds at every other contact.
 """
 
