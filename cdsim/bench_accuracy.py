@@ -1,0 +1,688 @@
+"""``cdsim bench accuracy``: reproduce published granular physics and analytic results (docs/accuracy.md).
+
+    cdsim bench accuracy [--quick] [--out DIR] [--only CASE ...]
+
+Cases (2D; the same harness takes 3D later):
+  jam_frictionless  packing fraction and isostatic coordination of frictionless bidisperse disks
+                    (size ratio 1.4, 50:50) after a stress-controlled isotropic compression
+  jam_frictional    the same protocol with mu = 0.5
+  force_tail        exponential tail of P(f/<f>) above the mean in the frictional jammed packing
+  shear_*           steady simple shear at constant normal stress, I ~ 1e-3: mu* = tau/sigma_n, (q/p)*,
+                    packing fraction and coordination, error bars from block averages of the steady part
+  mu_of_I           mu* and the packing fraction at four or more inertial numbers in 1e-3 .. 1e-1,
+                    fitted to mu* = mu_min + b I and phi = phi_max - a I (da Cruz et al. 2005)
+  analytic          binary collisions, stick/slip threshold, rolling 2/3 v0, Newton's cradle under CD,
+                    force transmission through a chain against the iteration count
+Writes accuracy.md, accuracy.csv and figures into --out (default runs/bench_accuracy).
+
+The p -> 0 extrapolation of the jamming values: soft-grain codes reach the jamming point only as p -> 0
+(their packing fraction grows with the overlaps). CD grains are rigid: overlaps stay within the solver's
+overlap allowance (1e-4 diameters) at any pressure, so packing fraction and coordination are independent of
+p up to z * 1e-4 ~ 4e-4 in packing fraction. The harness checks this instead of extrapolating: the
+packing is compressed to p0, then to 10 p0 and back to p0 / 10, and the spread is reported.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+P0 = 1.0e4
+RHO = 2600.0
+
+
+@dataclass
+class Check:
+    case: str
+    quantity: str
+    value: float
+    error: float
+    reference: str
+    low: float
+    high: float
+    confidence: str
+    source: str
+    passed: bool | None
+    note: str = ""
+
+
+# --------------------------------------------------------------------------- sizes
+SIZES = {
+    "quick": dict(n_jam=256, n_shear=256, shear_strain=1.2, shear_skip=0.4, n_mui=200, mui_strain=0.8,
+                  mui_skip=0.3, mui_I=(2e-3, 1e-2, 3e-2, 1e-1), shear_tol=1e-3, judge_statistics=False,
+                  n_pareto=100, pareto_strain=0.05, pareto_skip=0.01, pareto_tols=(1e-2, 1e-3, 1e-4),
+                  pareto_dts=(1e-4, 2e-4)),
+    "full": dict(n_jam=1024, n_shear=500, shear_strain=4.0, shear_skip=1.0, n_mui=400, mui_strain=3.0,
+                 mui_skip=1.0, mui_I=(1e-3, 3e-3, 1e-2, 3e-2, 1e-1), shear_tol=1e-3, judge_statistics=True,
+                 n_pareto=150, pareto_strain=0.2, pareto_skip=0.02, pareto_tols=(1e-2, 1e-3, 1e-4, 1e-5, 1e-6),
+                 pareto_dts=(5e-5, 1e-4, 2e-4)),
+}
+
+
+def _case(n, radius, friction, stages, seed, dt=1e-4, tol=1e-4, phi0=0.6, log_every=10, snapshot_every=0,
+          max_iterations=5000):
+    return {
+        "simulation": {"dimension": 2, "seed": seed, "dt": dt},
+        "particles": {"count": n, "density": RHO, "radius": radius},
+        "contact": {"friction": friction},
+        "cell": {"packing_fraction": phi0},
+        "solver": {"tolerance": tol, "max_iterations": max_iterations},
+        "output": {"log_every": log_every, "snapshot_every": snapshot_every},
+        "stages": stages,
+    }
+
+
+BIDISPERSE = {"distribution": "bidisperse", "small": 1.0e-3, "large": 1.4e-3, "large_fraction": 0.5}
+COMPRESS = {"name": "compress", "until": {"equilibrium": True, "max_time": 2.0},
+            "control": {"xx": {"stress": P0}, "yy": {"stress": P0}, "xy": {"stress": 0.0}}}
+
+
+def _iso(p, name, max_time=1.0):
+    return {"name": name, "until": {"equilibrium": True, "max_time": max_time},
+            "control": {"xx": {"stress": p}, "yy": {"stress": p}, "xy": {"stress": 0.0}}}
+
+
+def _run(d: dict, out: Path, from_state: Path | None = None):
+    from cdsim.config import case_from_dict
+    from cdsim.run import run_case
+
+    if from_state is not None:
+        d = copy.deepcopy(d)
+        d["particles"] = {"from": str(from_state)}
+        d["cell"] = {k: v for k, v in d["cell"].items() if k not in ("packing_fraction", "h")}
+    res = run_case(case_from_dict(d), out, overwrite=True)
+    import pandas as pd
+
+    log = pd.read_csv(out / "log.csv")
+    return res, log
+
+
+def _last_frame(run_dir: Path) -> dict:
+    from cdsim.io.snapshots import read_snapshots
+
+    return read_snapshots(run_dir)[-1]
+
+
+def _frame_coordination(frame: dict, min_contacts: int) -> dict:
+    from cdsim.post.analyze import coordination, ids_to_index
+
+    n = len(frame["ids"])
+    i = ids_to_index(frame["ids"], frame["particle_i"])
+    j = ids_to_index(frame["ids"], frame["particle_j"])
+    return coordination(n, i, j, min_contacts=min_contacts)
+
+
+def _packing_fraction(frame: dict) -> float:
+    return float(np.pi * np.sum(frame["radius"] ** 2) / abs(np.linalg.det(frame["h"])))
+
+
+def _block_mean(x: np.ndarray, nblocks: int = 8) -> tuple[float, float]:
+    """Mean and its standard error from nblocks block averages (correlated time series)."""
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if len(x) < nblocks * 2:
+        return float(np.mean(x)) if len(x) else math.nan, math.nan
+    b = np.array([blk.mean() for blk in np.array_split(x, nblocks)])
+    return float(x.mean()), float(b.std(ddof=1) / math.sqrt(nblocks))
+
+
+def _judge(value, err, low, high) -> bool:
+    """Pass when the value (with 2 standard errors) overlaps the published band."""
+    e = 0.0 if not np.isfinite(err) else 2.0 * err
+    return bool(value + e >= low and value - e <= high)
+
+
+# --------------------------------------------------------------------------- jamming
+def case_jamming(work: Path, size: dict, friction: float, seed: int = 101) -> tuple[list[Check], dict]:
+    """Isotropic compression of a bidisperse gas to p0, then to 10 p0 and back to p0/10 (rigid grains:
+    packing fraction and coordination must not depend on p)."""
+    n = size["n_jam"]
+    name = "jam_frictionless" if friction == 0 else "jam_frictional"
+    stages = [_iso(P0, "p0", 2.0), _iso(10 * P0, "10p0"), _iso(0.1 * P0, "p0/10")]
+    d = _case(n, BIDISPERSE, friction, stages, seed, dt=1e-4, tol=1e-5, snapshot_every=0, max_iterations=20000)
+    t0 = time.perf_counter()
+    res, log = _run(d, work / name)
+    wall = time.perf_counter() - t0
+    from cdsim.io.snapshots import read_snapshots
+
+    frames = read_snapshots(work / name)
+    # snapshots: start, and the end of each stage
+    ends = frames[1:]
+    min_c = 3 if friction == 0 else 2  # a frictionless disk needs d+1 = 3 contacts to be stable
+    phis = [_packing_fraction(f) for f in ends]
+    coords = [_frame_coordination(f, min_c) for f in ends]
+    phi = phis[0]
+    spread = float(np.max(phis) - np.min(phis))
+    zc = coords[0]
+    checks = []
+    if friction == 0:
+        checks.append(Check(name, "packing fraction at jamming", phi, spread, "0.842 (N -> inf)", 0.830, 0.850,
+                            "H/M", "O'Hern et al. PRE 68 011306 (2003)", abs(phi - 0.842) <= 0.012 + spread,
+                            f"N = {n}; finite-N spread ~0.005; error column = spread over p0, 10 p0, p0/10"))
+        checks.append(Check(name, "coordination, rattlers removed", zc["z_no_rattlers"], float(
+            np.ptp([c["z_no_rattlers"] for c in coords])), "4 (isostatic, 2d)", 3.85, 4.10, "H",
+            "O'Hern 2003; Agnolin & Roux 2007", 3.85 <= zc["z_no_rattlers"] <= 4.10,
+            f"rattlers (< 3 contacts, iterative): {zc['rattler_fraction']:.1%}; isostatic periodic count "
+            f"gives 4 - 2/N' = {4 - 2 / max(n - zc['n_rattlers'], 1):.4f}"))
+    else:
+        checks.append(Check(name, "packing fraction, mu = 0.5", phi, spread, "0.77-0.80 (high mu, soft DEM)",
+                            0.77, 0.81, "L", "Papanikolaou et al. PRL 110 198002 (2013)",
+                            0.77 <= phi <= 0.81, f"N = {n}; plausibility band"))
+        checks.append(Check(name, "coordination, rattlers removed", zc["z_no_rattlers"], float(
+            np.ptp([c["z_no_rattlers"] for c in coords])), "d+1 = 3 (mu -> inf) .. 4 (mu = 0)", 3.0, 3.6, "H/L",
+            "Silbert, Soft Matter 6 2918 (2010); Henkes et al. EPL 90 14003 (2010)",
+            3.0 <= zc["z_no_rattlers"] <= 3.6,
+            f"rattlers (< 2 contacts): {zc['rattler_fraction']:.1%}; z with rattlers {zc['z']:.3f}"))
+    checks.append(Check(name, "packing-fraction spread over p0, 10 p0, p0/10", spread, math.nan,
+                        "0 (rigid grains)", 0.0, 2e-3, "exact", "rigid-grain CD", spread <= 2e-3,
+                        f"phi at p0 / 10p0 / p0/10: {', '.join(f'{x:.4f}' for x in phis)}"))
+    info = {"name": name, "wall_s": wall, "phis": phis, "frame": ends[0], "run": str(work / name),
+            "coordination": {k: v for k, v in zc.items() if not isinstance(v, np.ndarray)}}
+    return checks, info
+
+
+def case_force_tail(info: dict) -> list[Check]:
+    from cdsim.post.analyze import force_tail_fit
+
+    fit = force_tail_fit(info["frame"]["normal_force"])
+    return [Check("force_tail", "beta in P(f) ~ exp(beta (1 - f/<f>)), f > <f>", fit["beta"], fit["beta_err"],
+                  "1.2-1.8 (~1.4 in 2D CD)", 1.2, 1.8, "form H, beta M", "Radjai et al. PRL 77 274 (1996)",
+                  _judge(fit["beta"], fit["beta_err"], 1.2, 1.8),
+                  f"{fit['n_tail']} forces above the mean of {fit['n']} (mu = 0.5 packing at p0); "
+                  f"histogram fit beta = {fit['beta_lsq']:.2f} +- {fit['beta_lsq_err']:.2f}")]
+
+
+# --------------------------------------------------------------------------- shear
+def inertial_rate(I: float, d_mean: float, p: float = P0) -> float:
+    """Shear rate giving inertial number I = rate <d> sqrt(rho/p)."""
+    return I / (d_mean * math.sqrt(RHO / p))
+
+
+def prepared_packing(work: Path, n: int, friction: float, seed: int, radius=None) -> Path:
+    """A jammed packing at p0 (stress-controlled compression of a gas at tol 1e-4), made once per
+    (n, friction, seed) and reused: prepare once, shear many times."""
+    radius = radius or BIDISPERSE
+    name = f"prep_n{n}_mu{friction:g}_s{seed}"
+    state = work / name / "checkpoint.h5"
+    if not state.exists():
+        d = _case(n, radius, friction, [copy.deepcopy(COMPRESS)], seed, dt=1e-4, tol=1e-4, max_iterations=20000)
+        res, _ = _run(d, work / name)
+        if res.exit_code != 0:
+            raise RuntimeError(f"preparation {name} failed: {res.message}")
+    return state
+
+
+def shear_run(work: Path, name: str, n: int, friction: float, I: float, strain: float, tol: float, seed: int,
+              radius=None, dt: float | None = None):
+    radius = radius or BIDISPERSE
+    d_mean = 2.0 * (radius["small"] + radius["large"]) / 2.0
+    rate = inertial_rate(I, d_mean)
+    if dt is None:
+        # about 2000 steps per unit strain at I = 1e-3, fewer at larger I, never above 2e-4 s
+        dt = min(2e-4, 1.0 / (rate * 1000.0))
+    state = prepared_packing(work, n, friction, seed, radius)
+    stages = [{"name": "shear", "until": {"strain_xy": strain},
+               "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": P0}, "xy": {"strain_rate": rate}}}]
+    d = _case(n, radius, friction, stages, seed, dt=dt, tol=tol, log_every=5)
+    t0 = time.perf_counter()
+    res, log = _run(d, work / name, from_state=state)
+    if res.exit_code != 0:
+        raise RuntimeError(f"{name} failed: {res.message}")
+    return res, log, time.perf_counter() - t0, rate
+
+
+def steady(log, skip: float):
+    s = log[log.stage == "shear"]
+    return s[s.stage_strain_xy >= skip]
+
+
+def shear_observables(s) -> dict:
+    mu = -s.stress_xy / s.stress_yy
+    out = {}
+    for key, series in (("mu_star", mu), ("q_over_p", s.q_over_p), ("phi", s.packing_fraction),
+                        ("z", s.coordination), ("sigma_yy", s.stress_yy), ("p", s.p)):
+        out[key], out[key + "_err"] = _block_mean(series.to_numpy())
+    out["max_overlap"] = float(s.max_overlap.max())
+    out["residual"] = float(s.residual.mean())
+    out["iterations"] = float(s.iterations.mean())
+    return out
+
+
+def case_shear(work: Path, size: dict, friction: float, seed: int = 201) -> tuple[list[Check], dict]:
+    name = "shear_frictionless" if friction == 0 else "shear_frictional"
+    res, log, wall, rate = shear_run(work, name, size["n_shear"], friction, 1e-3, size["shear_strain"],
+                                     size["shear_tol"], seed)
+    s = steady(log, size["shear_skip"])
+    o = shear_observables(s)
+    judge = size["judge_statistics"]
+    note = f"N = {size['n_shear']}, I = 1e-3, steady part gamma >= {size['shear_skip']}; error = block-average SE"
+    checks = []
+    if friction == 0:
+        checks.append(Check(name, "mu* = tau/sigma_n", o["mu_star"], o["mu_star_err"], "~0.1", 0.07, 0.13, "L",
+                            "Azema, Radjai & Roux PRE 91 010202 (2015); Peyneau & Roux 2008 (3D)",
+                            _judge(o["mu_star"], o["mu_star_err"], 0.07, 0.13) if judge else None, note))
+        checks.append(Check(name, "packing fraction (no dilatancy: ~ phi_J)", o["phi"], o["phi_err"],
+                            "~0.84 (= jamming)", 0.825, 0.85, "H (statement)", "Peyneau & Roux PRE 78 011307 (2008)",
+                            _judge(o["phi"], o["phi_err"], 0.825, 0.85) if judge else None, note))
+    else:
+        checks.append(Check(name, "(q/p)* = sin phi*", o["q_over_p"], o["q_over_p_err"], "0.25-0.30", 0.25, 0.30,
+                            "M/L", "Estrada, Taboada & Radjai PRE 78 021301 (2008)",
+                            _judge(o["q_over_p"], o["q_over_p_err"], 0.25, 0.30) if judge else None,
+                            note + f"; mu* = tau/sigma_n = {o['mu_star']:.3f} +- {o['mu_star_err']:.3f}"))
+        checks.append(Check(name, "critical packing fraction", o["phi"], o["phi_err"], "0.80-0.82", 0.78, 0.82,
+                            "M/L", "Estrada et al. 2008; Taboada et al. JGR 110 (2005)",
+                            _judge(o["phi"], o["phi_err"], 0.78, 0.82) if judge else None, note))
+        checks.append(Check(name, "coordination (rattlers included)", o["z"], o["z_err"], "3.0-3.4", 3.0, 3.4,
+                            "M/L", "Estrada et al. 2008", _judge(o["z"], o["z_err"], 3.0, 3.4) if judge else None,
+                            note))
+    checks.append(Check(name, "imposed sigma_yy / target (steady mean)", o["sigma_yy"] / P0, o["sigma_yy_err"] / P0,
+                        "1 (stress control)", 0.99, 1.01, "exact", "cell equation", _judge(
+                            o["sigma_yy"] / P0, o["sigma_yy_err"] / P0, 0.99, 1.01), note))
+    return checks, {"name": name, "log": log, "obs": o, "wall_s": wall, "rate": rate}
+
+
+def case_mu_of_inertial(work: Path, size: dict, seed: int = 301) -> tuple[list[Check], dict]:
+    mu_grain = 0.4  # da Cruz et al. 2005
+    pts = []
+    for k, I in enumerate(size["mui_I"]):
+        res, log, wall, rate = shear_run(work, f"muI_{k}", size["n_mui"], mu_grain, I, size["mui_strain"],
+                                         size["shear_tol"], seed)
+        s = steady(log, size["mui_skip"])
+        o = shear_observables(s)
+        d_mean = 2.0 * 1.2e-3
+        I_meas = rate * d_mean * np.sqrt(RHO / s.p.to_numpy()).mean()
+        pts.append({"I_target": I, "I": float(I_meas), **o, "wall_s": wall})
+    I = np.array([p["I"] for p in pts])
+    mu = np.array([p["mu_star"] for p in pts])
+    mue = np.array([max(p["mu_star_err"], 1e-4) for p in pts])
+    phi = np.array([p["phi"] for p in pts])
+    phe = np.array([max(p["phi_err"], 1e-5) for p in pts])
+    sel = I <= 0.2
+
+    def linfit(x, y, e):
+        A = np.vstack([np.ones_like(x), x]).T / e[:, None]
+        coef, *_ = np.linalg.lstsq(A, y / e, rcond=None)
+        cov = np.linalg.inv(A.T @ A)
+        return coef, np.sqrt(np.diag(cov))
+
+    (mu_min, b), (mu_min_e, b_e) = linfit(I[sel], mu[sel], mue[sel])
+    (phi_max, ma), (phi_max_e, a_e) = linfit(I[sel], phi[sel], phe[sel])
+    a = -ma
+    judge = size["judge_statistics"]
+    note = f"mu = 0.4, N = {size['n_mui']}, {len(pts)} inertial numbers, weighted linear fits for I <= 0.2"
+    checks = [
+        Check("mu_of_I", "mu_min (mu* = mu_min + b I)", float(mu_min), float(mu_min_e), "~0.25", 0.21, 0.29, "M",
+              "da Cruz et al. PRE 72 021309 (2005)", _judge(mu_min, mu_min_e, 0.21, 0.29) if judge else None, note),
+        Check("mu_of_I", "b", float(b), float(b_e), "~1.1", 0.6, 1.6, "M", "da Cruz et al. 2005",
+              _judge(b, b_e, 0.6, 1.6) if judge else None, note),
+        Check("mu_of_I", "phi_max (phi = phi_max - a I)", float(phi_max), float(phi_max_e), "~0.81", 0.79, 0.83,
+              "M", "da Cruz et al. 2005", _judge(phi_max, phi_max_e, 0.79, 0.83) if judge else None,
+              note + "; bidisperse here, polydisperse there"),
+        Check("mu_of_I", "a", float(a), float(a_e), "~0.3", 0.1, 0.6, "M", "da Cruz et al. 2005",
+              _judge(a, a_e, 0.1, 0.6) if judge else None, note),
+    ]
+    return checks, {"points": pts, "fit": {"mu_min": mu_min, "b": b, "phi_max": phi_max, "a": a}}
+
+
+# --------------------------------------------------------------------------- analytic
+def analytic_checks() -> list[Check]:
+    """Exact CD results computed with the real kernels (not re-implemented): each compared to its formula."""
+    from cdsim.config import case_from_dict
+    from cdsim.control import CellControl
+    from cdsim.core import cd2d
+    from cdsim.initial import state_from_arrays
+    from cdsim.step import Stepper
+
+    checks = []
+
+    def stepper(st, e_n=0.0, e_t=0.0, mu=0.0, dt=1e-3, rates=(0.0, 0.0, 0.0)):
+        d = {"simulation": {"dimension": 2, "dt": dt},
+             "particles": {"count": 2, "density": 1.0, "radius": {"distribution": "mono", "value": 0.5}},
+             "contact": {"friction": mu, "restitution_normal": e_n, "restitution_tangential": e_t},
+             "cell": {"h": st.h.tolist()}, "solver": {"tolerance": 1e-12, "max_iterations": 100000},
+             "stages": [{"until": {"steps": 1}, "control": {"xx": {"strain_rate": rates[0]},
+                                                             "yy": {"strain_rate": rates[1]},
+                                                             "xy": {"strain_rate": rates[2]}}}]}
+        case = case_from_dict(d)
+        s = Stepper(case, st)
+        s.set_stage(CellControl.from_stage(case.stages[0], 2, 1.0, 1e12), dt)
+        return s
+
+    # 1. binary head-on collisions, unequal masses, e_n in {0, 0.5, 1}
+    for e in (0.0, 0.5, 1.0):
+        st = state_from_arrays([[3.0, 5.0], [4.30001, 5.0]], [0.5, 0.8], np.diag([10.0, 10.0]))
+        m1, m2 = st.mass
+        st.v[0] = [3.0 * m2 / (m1 + m2), 0.0]
+        st.v[1] = [-3.0 * m1 / (m1 + m2), 0.0]
+        stepper(st, e_n=e).step(st)
+        u = st.v[1, 0] - st.v[0, 0]
+        err = abs(u - 3.0 * e)
+        checks.append(Check("analytic", f"restitution e_n = {e}: separation / approach speed", u / 3.0, err,
+                            f"{e}", e - 1e-12, e + 1e-12, "exact", "Newton's law (seed eq. 4)", err < 1e-12,
+                            "gap 1e-5 at the start: impact inside the step"))
+    # 2. stick / slip threshold: free disk pressed on a fixed one with normal load N and tangential T:
+    #    a disk (I = m r^2/2) sticks iff T <= 3 mu N (it can roll), slides above
+    m, r, dt, N, mu = 2.0, 0.5, 1e-3, 10.0, 0.4
+    I_ = 0.5 * m * r * r
+    z2 = np.zeros((2, 2))
+    for ratio, expect in ((0.99, "stick"), (1.01, "slide")):
+        T = ratio * 3 * mu * N
+        v = np.array([[0.0, 0.0], [-dt * T / m, -dt * N / m]])
+        w = np.zeros(2)
+        Pn, Pt = np.zeros(1), np.zeros(1)
+        cd2d.nlgs_solve_2d(1, np.array([0], np.int32), np.array([1], np.int32), np.zeros(1), np.ones(1),
+                           np.zeros(1), np.zeros(1), np.array([r]), np.array([r]), np.array([m]),
+                           np.array([1.0 / (1 / m + r * r / I_)]), np.zeros(1), np.zeros(1), Pn, Pt, mu, v, w,
+                           np.array([0.0, 1 / m]), np.array([0.0, 1 / I_]), z2.copy(), z2.copy(),
+                           np.full((2, 2), np.inf), False, np.zeros(1), np.zeros(1), np.zeros(1), 0.0, 1.0, 1e-14,
+                           1, 100, False)
+        slid = abs(Pt[0]) >= mu * Pn[0] * (1 - 1e-12)
+        checks.append(Check("analytic", f"T = {ratio} x 3 mu N: {expect}s", abs(Pt[0]) / (mu * Pn[0]), math.nan,
+                            "|Pt| / mu Pn < 1 (stick) or = 1 (slide)", 0, 1, "exact",
+                            "Coulomb (seed eq. 3) with rolling (W_tt = 3/m)", slid == (expect == "slide")))
+    # 3. rolling: a disk launched sliding at v0 on a rough fixed disk, pressed by a constant load, ends
+    #    rolling at v0 / (1 + I/(m r^2)) = 2/3 v0 (kernels stepped with the load in the free velocity)
+    v0, g = 1.0, 50.0
+    v = np.array([[0.0, 0.0], [-v0, 0.0]])  # tangent t = (-n_y, n_x) = -x for n = +y: u_t = +v0
+    w = np.zeros(2)
+    Pn, Pt = np.zeros(1), np.zeros(1)
+    for _ in range(2000):
+        v[1, 1] -= dt * g  # load towards the support
+        cd2d.nlgs_solve_2d(1, np.array([0], np.int32), np.array([1], np.int32), np.zeros(1), np.ones(1),
+                           np.zeros(1), np.zeros(1), np.array([r]), np.array([r]), np.array([m]),
+                           np.array([1.0 / (1 / m + r * r / I_)]), np.zeros(1), np.zeros(1), Pn, Pt, 0.3, v, w,
+                           np.array([0.0, 1 / m]), np.array([0.0, 1 / I_]), z2.copy(), z2.copy(),
+                           np.full((2, 2), np.inf), False, np.zeros(1), np.zeros(1), np.zeros(1), 0.0, 1.0, 1e-14,
+                           1, 100, False)
+    vend = abs(v[1, 0])
+    checks.append(Check("analytic", "rolling speed after sliding / v0", vend / v0, abs(vend / v0 - 2 / 3),
+                        "2/3 (disk)", 2 / 3 - 1e-9, 2 / 3 + 1e-9, "exact", "rigid body + Coulomb",
+                        abs(vend / v0 - 2 / 3) < 1e-9, "contact point at rest at the end: rolling without sliding"))
+    # 4. Newton's cradle, e_n = 1: CD solves the chain's contacts simultaneously. With all contacts of the
+    #    step coupled, the unique complementarity solution is v1 = (2/N - 1) v0, v2..vN = 2 v0 / N (momentum
+    #    and energy conserved), not the sequential answer (only the last ball leaves at v0).
+    for Nb in (3, 5):
+        pos = [[2.0 + k * 1.0, 5.0] for k in range(Nb)]
+        st = state_from_arrays(pos, [0.5] * Nb, np.diag([20.0, 10.0]))
+        st.v[:, 0] = -1.0 / Nb
+        st.v[0, 0] += 1.0  # zero total momentum: ball 1 at v0 = 1 relative to the others
+        stepper(st, e_n=1.0).step(st)
+        rel = st.v[:, 0] - st.v[:, 0].mean() + 1.0 / Nb  # back to the frame where the chain was at rest
+        want = np.r_[2.0 / Nb - 1.0, np.full(Nb - 1, 2.0 / Nb)]
+        err = float(np.abs(rel - want).max())
+        ke = 0.5 * np.sum(rel ** 2)
+        checks.append(Check("analytic", f"Newton's cradle N = {Nb}, e_n = 1: max |v - CD solution|", err, math.nan,
+                            "v1 = (2/N - 1) v0, others 2 v0/N", 0, 1e-9, "exact",
+                            "simultaneous impact (data/validation.md)", err < 1e-9,
+                            f"energy ratio {ke / 0.5:.12f}; the sequential result (0, ..., 0, v0) is not CD's"))
+    # 5. iterative rigidity: a straight chain of 20 touching disks at rest hit by one at v0 (e_n = 0): the
+    #    converged CD solution moves the whole chain at v0/21; with too few Gauss-Seidel iterations the
+    #    impulse does not reach the far end and the chain looks elastic (Unger et al. PRE 65 061305 (2002))
+    for iters in (10, 100, 1000, 100000):
+        Nb = 21
+        st = state_from_arrays([[0.5 + k, 5.0] for k in range(Nb)], [0.5] * Nb, np.diag([30.0, 10.0]))
+        st.v[:, 0] = -1.0 / Nb
+        st.v[0, 0] += 1.0
+        s = stepper(st)
+        s.max_it = iters
+        s.min_it = 1
+        s.step(st)
+        vx = st.v[:, 0] + 1.0 / Nb
+        spread = float((vx.max() - vx.min()) * Nb)
+        checks.append(Check("analytic", f"impact on a chain of 20, {iters} iterations: velocity spread / (v0/21)",
+                            spread, math.nan, "0 when converged", 0, 1e-6 if iters >= 100000 else math.inf,
+                            "exact", "Unger et al. PRE 65 061305 (2002)", spread < 1e-6 if iters >= 100000 else None,
+                            "(max - min) of the chain velocities; not judged below convergence"))
+    return checks
+
+
+# --------------------------------------------------------------------------- report
+def write_report(out: Path, checks: list[Check], extra: dict, size_name: str) -> None:
+    import csv
+
+    rows = [asdict(c) for c in checks]
+    with open(out / "accuracy.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    lines = [f"# cdsim accuracy ({size_name} size)", "",
+             f"Machine: {extra.get('machine', '')}. Wall time {extra.get('wall_s', 0):.0f} s.", "",
+             "| case | quantity | cdsim | +- | published | band | conf. | source | pass | note |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for c in checks:
+        ok = {True: "PASS", False: "FAIL", None: "(not judged)"}[c.passed]
+        band = f"[{c.low:g}, {c.high:g}]" if np.isfinite(c.high) else "-"
+        err = f"{c.error:.2g}" if np.isfinite(c.error) else ""
+        lines.append(f"| {c.case} | {c.quantity} | {c.value:.4g} | {err} | {c.reference} | {band} | {c.confidence} "
+                     f"| {c.source} | {ok} | {c.note} |")
+    (out / "accuracy.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    (out / "accuracy.json").write_text(json.dumps(extra, indent=1, default=str), encoding="utf-8")
+
+
+def plot_mu_of_inertial(out: Path, info: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = info["points"]
+    I = np.array([p["I"] for p in pts])
+    fig, axs = plt.subplots(1, 2, figsize=(10, 4))
+    axs[0].errorbar(I, [p["mu_star"] for p in pts], yerr=[2 * p["mu_star_err"] for p in pts], fmt="o", label="cdsim")
+    x = np.linspace(0, I.max() * 1.1, 50)
+    f = info["fit"]
+    axs[0].plot(x, f["mu_min"] + f["b"] * x, "-", label=f"fit {f['mu_min']:.3f} + {f['b']:.2f} I")
+    axs[0].plot(x, 0.25 + 1.1 * x, "k--", label="da Cruz 2005: 0.25 + 1.1 I")
+    axs[0].set_xlabel("I")
+    axs[0].set_ylabel(r"$\mu^* = \tau/\sigma_n$")
+    axs[0].legend()
+    axs[1].errorbar(I, [p["phi"] for p in pts], yerr=[2 * p["phi_err"] for p in pts], fmt="o")
+    axs[1].plot(x, f["phi_max"] - f["a"] * x, "-", label=f"fit {f['phi_max']:.3f} - {f['a']:.2f} I")
+    axs[1].plot(x, 0.81 - 0.3 * x, "k--", label="da Cruz 2005: 0.81 - 0.3 I")
+    axs[1].set_xlabel("I")
+    axs[1].set_ylabel("packing fraction")
+    axs[1].legend()
+    fig.tight_layout()
+    fig.savefig(out / "mu_of_I.png", dpi=110)
+
+
+def plot_shear(out: Path, infos: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 3, figsize=(14, 3.8))
+    for info in infos:
+        s = info["log"][info["log"].stage == "shear"]
+        lab = info["name"].replace("shear_", "")
+        axs[0].plot(s.stage_strain_xy, -s.stress_xy / s.stress_yy, lw=0.7, label=lab)
+        axs[1].plot(s.stage_strain_xy, s.packing_fraction, lw=0.7, label=lab)
+        axs[2].plot(s.stage_strain_xy, s.coordination, lw=0.7, label=lab)
+    axs[0].set_ylabel(r"$\tau/\sigma_n$")
+    axs[1].set_ylabel("packing fraction")
+    axs[2].set_ylabel("coordination")
+    for ax in axs:
+        ax.set_xlabel("shear strain")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "shear_steady.png", dpi=110)
+
+
+def plot_force_pdf(out: Path, frame: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cdsim.post.analyze import force_pdf, force_tail_fit
+
+    pdf = force_pdf(frame["normal_force"])
+    fit = force_tail_fit(frame["normal_force"])
+    fig, ax = plt.subplots(figsize=(5, 4))
+    sel = pdf["count"] > 0
+    ax.semilogy(pdf["center"][sel], pdf["density"][sel], "o", label="cdsim (mu = 0.5, jammed)")
+    x = np.linspace(1, pdf["center"].max(), 30)
+    ax.semilogy(x, fit["amplitude"] * np.exp(fit["beta"] * (1 - x)), "-",
+                label=f"exp tail, beta = {fit['beta']:.2f} +- {fit['beta_err']:.2f}")
+    ax.semilogy(x, fit["amplitude"] * np.exp(1.4 * (1 - x)), "k--", label="beta = 1.4 (Radjai 1996)")
+    ax.set_xlabel("f / <f>")
+    ax.set_ylabel("P(f / <f>)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "force_pdf.png", dpi=110)
+
+
+def speed_vs_error(work: Path, size: dict, seed: int = 401) -> dict:
+    """Solver tolerance x time step for the quasi-static shear (I = 1e-3, mu = 0.5): wall time per unit strain
+    against the error of each observable relative to the tightest run (smallest dt, smallest tolerance).
+    All runs shear the same jammed packing; observables are averages over the same strain window, so the
+    errors mix the systematic effect of (tol, dt) with the divergence of chaotic trajectories; the latter
+    is the floor visible between the tightest settings."""
+    n = size["n_pareto"]
+    prep = _case(n, BIDISPERSE, 0.5, [copy.deepcopy(COMPRESS)], seed, dt=1e-4, tol=1e-5, max_iterations=20000)
+    _run(prep, work / "pareto_prep")
+    state = work / "pareto_prep" / "checkpoint.h5"
+    rate = inertial_rate(1e-3, 2.4e-3)
+    rows = []
+    for dt in size["pareto_dts"]:
+        for tol in size["pareto_tols"]:
+            stage = {"name": "shear", "until": {"strain_xy": size["pareto_strain"]},
+                     "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": P0}, "xy": {"strain_rate": rate}}}
+            d = _case(n, BIDISPERSE, 0.5, [stage], seed, dt=dt, tol=tol, log_every=1, max_iterations=100000)
+            name = f"pareto_dt{dt:g}_tol{tol:g}"
+            res, log = _run(d, work / name, from_state=state)
+            s = log[log.stage_strain_xy >= size["pareto_skip"]]
+            sim_s = res.summary["timings"]["simulation_s"]
+            rows.append({"dt": dt, "tol": tol, "wall_per_strain_s": sim_s / size["pareto_strain"],
+                         "iterations": float(log.iterations.mean()),
+                         "p": float(s.p.mean()), "mu_star": float((-s.stress_xy / s.stress_yy).mean()),
+                         "phi": float(s.packing_fraction.mean()), "z": float(s.coordination.mean()),
+                         "max_overlap_d": float(log.max_overlap.max() / 2.4e-3),
+                         "residual": float(log.residual.mean()),
+                         "sigma_yy_dev": float((s.stress_yy / P0 - 1).abs().mean())})
+    ref = min(rows, key=lambda r: (r["dt"], r["tol"]))
+    for r in rows:
+        r["err_p"] = abs(r["p"] - ref["p"]) / P0
+        r["err_mu_star"] = abs(r["mu_star"] - ref["mu_star"])
+        r["err_phi"] = abs(r["phi"] - ref["phi"])
+        r["err_z"] = abs(r["z"] - ref["z"])
+    return {"rows": rows, "reference": {"dt": ref["dt"], "tol": ref["tol"]}, "n": n,
+            "strain": size["pareto_strain"]}
+
+
+def plot_pareto(out: Path, info: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ref = info["reference"]
+    rows = [r for r in info["rows"] if not (r["dt"] == ref["dt"] and r["tol"] == ref["tol"])]
+    fig, axs = plt.subplots(1, 3, figsize=(15, 4.2))
+    for ax, key, lab in ((axs[0], "err_mu_star", r"|$\Delta\mu^*$|"), (axs[1], "err_phi", "|Δ packing fraction|"),
+                         (axs[2], "max_overlap_d", "max overlap / <d>")):
+        dts = sorted({r["dt"] for r in rows})
+        for k, dt in enumerate(dts):
+            rr = sorted([r for r in rows if r["dt"] == dt], key=lambda r: r["tol"])
+            ax.loglog([r["wall_per_strain_s"] for r in rr], [max(r[key], 1e-8) for r in rr], "o-", color=f"C{k}",
+                      label=f"dt = {dt:g} s")
+            for r in rr:
+                ax.annotate(f"{r['tol']:g}", (r["wall_per_strain_s"], max(r[key], 1e-8)), fontsize=7)
+        # Pareto front: points not dominated in (time, error)
+        pts = sorted(rows, key=lambda r: r["wall_per_strain_s"])
+        front, best = [], np.inf
+        for r in pts:
+            if r[key] < best:
+                front.append(r)
+                best = r[key]
+        ax.loglog([r["wall_per_strain_s"] for r in front], [max(r[key], 1e-8) for r in front], "k--", lw=0.8,
+                  label="Pareto front")
+        ax.set_xlabel("wall time per unit strain [s]")
+        ax.set_ylabel(lab)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Speed against error: quasi-static shear, N = {info['n']}, labels = solver tolerance, "
+                 f"reference dt = {info['reference']['dt']:g}, tol = {info['reference']['tol']:g}")
+    fig.tight_layout()
+    fig.savefig(out / "speed_vs_error.png", dpi=110)
+
+
+def write_pareto(out: Path, info: dict) -> None:
+    import csv
+
+    rows = info["rows"]
+    with open(out / "speed_vs_error.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    lines = ["| dt [s] | tol | wall/strain [s] | iterations | err p / p0 | err mu* | err phi | err z | "
+             "max overlap / d | residual | mean dev sigma_yy |", "|" + "---|" * 11]
+    for r in rows:
+        lines.append(f"| {r['dt']:g} | {r['tol']:g} | {r['wall_per_strain_s']:.3g} | {r['iterations']:.0f} | "
+                     f"{r['err_p']:.2g} | {r['err_mu_star']:.2g} | {r['err_phi']:.2g} | {r['err_z']:.2g} | "
+                     f"{r['max_overlap_d']:.2g} | {r['residual']:.2g} | {r['sigma_yy_dev']:.2g} |")
+    (out / "speed_vs_error.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+CASES = ("analytic", "jam_frictionless", "jam_frictional", "force_tail", "shear_frictionless", "shear_frictional",
+         "mu_of_I", "speed_vs_error")
+
+
+def main(quick: bool = False, out: str | Path = "runs/bench_accuracy", only: list[str] | None = None) -> list[Check]:
+    import os
+    import platform
+
+    size_name = "quick" if quick else "full"
+    size = SIZES[size_name]
+    out = Path(out)
+    work = out / "runs"
+    work.mkdir(parents=True, exist_ok=True)
+    todo = set(only or CASES)
+    if "force_tail" in todo:
+        todo.add("jam_frictional")
+    t0 = time.perf_counter()
+    checks: list[Check] = []
+    extra: dict = {"size": size_name, "sizes": size,
+                   "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                              f"{platform.platform()}"}
+    if "analytic" in todo:
+        checks += analytic_checks()
+    if "jam_frictionless" in todo:
+        c, info = case_jamming(work, size, 0.0)
+        checks += c
+        extra["jam_frictionless"] = {k: v for k, v in info.items() if k != "frame"}
+    if "jam_frictional" in todo:
+        c, info = case_jamming(work, size, 0.5)
+        checks += c
+        extra["jam_frictional"] = {k: v for k, v in info.items() if k != "frame"}
+        if "force_tail" in todo:
+            checks += case_force_tail(info)
+            plot_force_pdf(out, info["frame"])
+    shear_infos = []
+    for name, mu in (("shear_frictionless", 0.0), ("shear_frictional", 0.5)):
+        if name in todo:
+            c, info = case_shear(work, size, mu)
+            checks += c
+            shear_infos.append(info)
+            extra[name] = {"obs": info["obs"], "wall_s": info["wall_s"], "rate": info["rate"]}
+    if shear_infos:
+        plot_shear(out, shear_infos)
+    if "mu_of_I" in todo:
+        c, info = case_mu_of_inertial(work, size)
+        checks += c
+        extra["mu_of_I"] = info
+        plot_mu_of_inertial(out, info)
+    if "speed_vs_error" in todo:
+        info = speed_vs_error(work, size)
+        extra["speed_vs_error"] = info
+        write_pareto(out, info)
+        plot_pareto(out, info)
+    extra["wall_s"] = time.perf_counter() - t0
+    write_report(out, checks, extra, size_name)
+    return checks
