@@ -67,22 +67,33 @@ def run(case: Path = typer.Argument(..., help="case file (TOML)"),
         overwrite: bool = typer.Option(False, "--overwrite", help="replace the run files of an existing folder"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar and no summary (batch jobs)"),
         set_: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
-        json_out: bool = typer.Option(False, "--json", help="print summary.json on stdout at the end")):
+        json_out: bool = typer.Option(False, "--json", help="print summary.json on stdout at the end"),
+        resume_: bool = typer.Option(False, "--resume", help="continue the unfinished run of this case in the folder "
+                                     "(as cdsim resume), leave a finished one as it is, else start it")):
     """Run a case into a run folder (case.toml, log.csv, snapshots.h5/.xdmf, checkpoint.h5, summary.json)."""
     c = _load(case, set_ or [])
     from cdsim.initial import feasibility_problems
-    from cdsim.run import RunInputError, print_summary, run_case
+    from cdsim.run import RunInputError, print_summary, run_case, run_or_resume
 
     probs = feasibility_problems(c, case.parent)
     if probs:
         _fail_input(probs)
     out = output if output is not None else Path(c.output.directory or f"runs/{case.stem}")
+    if resume_ and overwrite:
+        _fail_input([("", "--resume continues the run in the folder, --overwrite replaces it: give one of them")])
     try:
-        res = run_case(c, out, overwrite=overwrite, quiet=quiet, case_source=str(case), base_dir=case.parent,
-                       overrides=set_ or [],
-                       progress=not quiet and not json_out)
+        if resume_:
+            res = run_or_resume(c, out, case_source=str(case), base_dir=case.parent, overrides=set_ or [],
+                                progress=not quiet and not json_out)
+        else:
+            res = run_case(c, out, overwrite=overwrite, quiet=quiet, case_source=str(case), base_dir=case.parent,
+                           overrides=set_ or [],
+                           progress=not quiet and not json_out)
     except RunInputError as e:
         _fail_input([("", str(e))])
+    if res.message.endswith("finished before, nothing to do"):  # run --resume on a finished run
+        typer.echo(res.message, err=True)
+        raise typer.Exit(res.exit_code)
     if json_out:
         typer.echo(json.dumps(res.summary, indent=2, default=str))
     elif not quiet:
@@ -107,6 +118,8 @@ def resume(run_dir: Path = typer.Argument(..., help="run folder with case.toml a
         typer.echo(json.dumps(res.summary, indent=2, default=str))
     elif not quiet:
         print_summary(res)
+    elif res.exit_code != 0:
+        typer.echo(f"cdsim: {res.status}: {res.message}", err=True)
     raise typer.Exit(res.exit_code)
 
 
@@ -214,6 +227,29 @@ def sweep(sweep_file: Path = typer.Argument(..., help="sweep file (TOML): base c
     else:
         typer.echo(f"{res.index}")
     raise typer.Exit(res.exit_code)
+
+
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: accuracy against published values, speed.")
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("accuracy")
+def bench_accuracy(quick: bool = typer.Option(False, "--quick", help="CI sizes (a few minutes)"),
+                   out: Path | None = typer.Option(None, "--out", help="report folder"),
+                   only: list[str] | None = typer.Option(None, "--only", help="run only this case (repeatable)")):
+    """Published granular physics and analytic CD results, and speed against error (docs/accuracy.md).
+
+    Writes accuracy.md / accuracy.json / figures in the report folder; exit 1 if a check fails."""
+    from cdsim.bench_accuracy import CASES
+    from cdsim.bench_accuracy import main as accuracy_main
+
+    bad = [c for c in (only or []) if c not in CASES]
+    if bad:
+        _fail_input([("--only", f"unknown case {b!r}: one of {', '.join(CASES)}") for b in bad])
+    folder = out or Path("runs/bench_accuracy_quick" if quick else "runs/bench_accuracy")
+    checks = accuracy_main(quick=quick, out=folder, only=only or None)
+    typer.echo((Path(folder) / "accuracy.md").read_text(encoding="utf-8"))
+    raise typer.Exit(1 if any(c.passed is False for c in checks) else 0)
 
 
 def main():

@@ -224,7 +224,7 @@ class Detection(_Model):
 class Solver(_Model):
     """[solver]: nonlinear Gauss-Seidel settings."""
 
-    tolerance: PositiveFloat = Field(1.0e-4, description="epsilon_f of the stopping rule")
+    tolerance: PositiveFloat = Field(1.0e-3, description="epsilon_f of the stopping rule")
     max_iterations: Annotated[int, Field(ge=1)] = 1000
     min_iterations: Annotated[int, Field(ge=1)] = 2
     criterion: Literal["quad", "max"] = Field(
@@ -232,8 +232,9 @@ class Solver(_Model):
         description="quad: rms impulse change / mean normal impulse; max: largest change / mean normal impulse",
     )
     relaxation: Annotated[float, Field(gt=0, lt=2)] = Field(1.0, description="over-relaxation factor")
-    overlap_tolerance: NonNegFloat = Field(
-        1.0e-4, description="overlap allowance, fraction of the mean diameter: deeper overlaps are pulled back"
+    overlap_tolerance: Literal["auto"] | NonNegFloat = Field(
+        "auto", description="overlap allowance, fraction of the mean diameter: deeper overlaps are pulled back; "
+                            "auto = max(1e-4, tolerance)"
     )
 
     @model_validator(mode="after")
@@ -502,6 +503,37 @@ def _loc(loc: tuple) -> str:
     return ".".join(parts)
 
 
+_TYPE_WORDS = {"dict_type": "must be a table", "model_type": "must be a table", "list_type": "must be a list",
+               "model_attributes_type": "must be a table",
+               "float_type": "must be a number", "int_type": "must be an integer", "bool_type": "must be true or false",
+               "string_type": "must be a string", "finite_number": "must be a finite number (not nan or inf)",
+               "int_from_float": "must be an integer"}
+
+
+def _plain_rule(msg: str, kind: str) -> str:
+    """pydantic's 'Input should be ...' as a rule on the key: 'must be ...'."""
+    if kind in _TYPE_WORDS:
+        return _TYPE_WORDS[kind]
+    if msg.startswith("Input should be "):
+        return "must be " + msg[len("Input should be "):]
+    return msg
+
+
+def _describe_input(value) -> str:
+    """A short description of the offending TOML value for an error message."""
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, list):
+        return "a list"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        text = value if len(value) <= 40 else value[:37] + "..."
+        return f"the string {text!r}"
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _pydantic_problems(err: ValidationError) -> list[tuple[str, str]]:
     problems = []
     seen = set()
@@ -514,6 +546,13 @@ def _pydantic_problems(err: ValidationError) -> list[tuple[str, str]]:
             msg = "required key is missing"
         elif msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
+        elif e["type"] == "union_tag_invalid":
+            c = e.get("ctx") or {}
+            msg = f"distribution must be one of {c.get('expected_tags', '?')} (got {c.get('tag')!r})"
+        elif e["type"] == "union_tag_not_found":
+            msg = "needs a 'distribution' key (mono, uniform, bidisperse or lognormal)"
+        elif "input" in e and not (e["type"] == "literal_error" and "auto" in msg):
+            msg = _plain_rule(msg, e["type"]) + f" (got {_describe_input(e['input'])})"
         ctx = e.get("ctx") or {}
         if "error" in ctx and isinstance(ctx["error"], CaseError):
             for p in ctx["error"].problems:

@@ -15,7 +15,13 @@ from __future__ import annotations
 import numpy as np
 
 from cdsim.cell import perpendicular_widths
-from cdsim.core.broadphase import bin_particles, candidate_pairs, neighbour_offsets
+from cdsim.core.broadphase import (
+    bin_particles,
+    candidate_pairs,
+    candidate_pairs_2d,
+    candidate_pairs_parallel_2d,
+    neighbour_offsets,
+)
 from cdsim.core.integrate import max_norm_rows
 from cdsim.state import PairList, SimState
 
@@ -51,8 +57,14 @@ def pair_keys(pi: np.ndarray, pj: np.ndarray, shift: np.ndarray, n_particles: in
 class Detector:
     """Owns the broad-phase work arrays; ``rebuild(state, margin)`` replaces ``state.pairs``."""
 
-    def __init__(self, dim: int, n: int):
+    def __init__(self, dim: int, n: int, threads: int = 1):
         self.dim = dim
+        #: "2d" (serial, d = 2 specialised), "parallel" (numba prange, 2D) or "generic" (any d); all give
+        #: the same pairs in the same order
+        self.kernel = ("parallel" if threads > 1 else "2d") if dim == 2 else "generic"
+        self.counts = np.zeros(n + 1, np.int64)
+        self.last_carried = 0
+        self.last_old = 0
         self.offsets = neighbour_offsets(dim)
         self.bin_of = np.zeros(n, np.int64)
         self.order = np.zeros(n, np.int64)
@@ -76,14 +88,23 @@ class Detector:
         bin_particles(st.s, nbins, self.bin_of, self.bin_start, self.order)
         while True:
             new = PairList.empty(self.dim, self.capacity)
-            count = candidate_pairs(st.s, st.radius, st.h, nbins, self.offsets, margin, self.bin_of,
-                                    self.bin_start, self.order, new.pi, new.pj, new.shift)
+            if self.kernel == "parallel":
+                count = candidate_pairs_parallel_2d(st.s, st.radius, st.h, nbins, margin, self.bin_of,
+                                                    self.bin_start, self.order, self.counts, new.pi, new.pj,
+                                                    new.shift)
+            elif self.kernel == "2d":
+                count = candidate_pairs_2d(st.s, st.radius, st.h, nbins, margin, self.bin_of, self.bin_start,
+                                           self.order, new.pi, new.pj, new.shift)
+            else:
+                count = candidate_pairs(st.s, st.radius, st.h, nbins, self.offsets, margin, self.bin_of,
+                                        self.bin_start, self.order, new.pi, new.pj, new.shift)
             if count <= new.pi.shape[0]:
                 break
             self.capacity = int(count * 1.3) + 16
         new.n = count
         new.margin = margin
-        transfer_warm_start(st.pairs, new, st.n)
+        self.last_old = int(np.count_nonzero(st.pairs.Pn[:st.pairs.n]))
+        self.last_carried = transfer_warm_start(st.pairs, new, st.n)
         st.pairs = new
         st.disp[:] = 0.0
         st.h_ref = st.h.copy()

@@ -7,26 +7,69 @@ be a readable cdsim state of the same dimension.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 
-from cdsim.config import Case
+from cdsim.config import Case, CaseError
 from cdsim.control import auto_cell_mass
 from cdsim.detect import min_width_required
-from cdsim.generate import cell_for_packing_fraction, generate_sample, perpendicular_widths, sample_radii
+from cdsim.generate import (
+    GenerationError,
+    cell_for_packing_fraction,
+    generate_sample,
+    perpendicular_widths,
+    sample_radii,
+)
 from cdsim.io.checkpoint import NotAStateError, load_state
 from cdsim.state import Energy, PairList, SimState, grain_mass_inertia
 from cdsim.step import AUTO_MARGIN
 
+#: most grains a generated sample may have (memory: about 1 kB per grain over all arrays)
+MAX_COUNT = 10 ** 8
+
 
 def resolve_from_path(case: Case, base_dir: Path | None) -> Path:
     p = Path(case.particles.from_)
-    if not p.is_absolute() and base_dir is not None and not p.exists():
-        alt = base_dir / p
-        if alt.exists():
-            return alt
+    try:
+        if not p.is_absolute() and base_dir is not None and not p.exists():
+            alt = base_dir / p
+            if alt.exists():
+                return alt
+    except (OSError, ValueError):  # an unusable path (embedded NUL, too long): load_state says so
+        pass
     return p
+
+
+def state_problems(st: SimState, path) -> list[str]:
+    """What makes a loaded state unusable as a starting point (NaN, non-positive masses, a bad cell)."""
+    probs = []
+    for name in ("s", "v", "w", "radius", "mass", "inertia", "h", "hdot"):
+        a = getattr(st, name)
+        if not np.all(np.isfinite(a)):
+            probs.append(f"{name} has NaN or Inf values")
+    if st.n < 2:
+        probs.append(f"it holds {st.n} grain(s), at least 2 are needed")
+    for name in ("radius", "mass", "inertia"):
+        a = getattr(st, name)
+        if a.size and not np.all(a > 0):
+            probs.append(f"{name} must be > 0 for every grain")
+    h = st.h
+    if h.shape != (st.dim, st.dim) or np.any(np.tril(h, -1) != 0) or not np.all(np.diag(h) > 0):
+        probs.append("the cell h is not upper triangular with a positive diagonal")
+    if st.s.size and (np.any(st.s < 0) or np.any(st.s > 1)):
+        probs.append("reduced coordinates s lie outside [0, 1]")
+    return [f"{path}: not a usable cdsim state: {p}" for p in probs]
+
+
+def _width_text(w: float, need: float) -> tuple[str, str]:
+    """The two widths with enough digits to tell them apart."""
+    for digits in (4, 6, 8, 10, 12, 17):
+        a, b = f"{w:.{digits}g}", f"{need:.{digits}g}"
+        if a != b:
+            return a, b
+    return repr(w), repr(need)
 
 
 def margin_for(case: Case, radius: np.ndarray) -> float:
@@ -46,11 +89,19 @@ def feasibility_problems(case: Case, base_dir: Path | None = None) -> list[tuple
             return [("particles.from", str(e))]
         if st.dim != dim:
             return [("particles.from", f"{path} holds a {st.dim}D state but simulation.dimension = {dim}")]
+        bad = state_problems(st, path)
+        if bad:
+            return [("particles.from", b) for b in bad]
         radius, h = st.radius, st.h
         where = "particles.from"
     else:
+        if case.particles.count > MAX_COUNT:
+            return [("particles.count", f"{case.particles.count} grains: at most {MAX_COUNT:.0e} (memory)")]
         rng = np.random.default_rng(case.simulation.seed)
-        radius = sample_radii(case.particles.radius, case.particles.count, rng)
+        try:
+            radius = sample_radii(case.particles.radius, case.particles.count, rng)
+        except GenerationError as e:
+            return [("particles.radius", str(e))]
         if case.cell.h is not None:
             h = np.array(case.cell.h, float)
             where = "cell.h"
@@ -69,17 +120,72 @@ def feasibility_problems(case: Case, base_dir: Path | None = None) -> list[tuple
         problems.append(("detection.alert", f"{case.detection.alert} must be smaller than the margin {margin:.4g}"))
     need = min_width_required(radius, margin)
     w = float(perpendicular_widths(h).min())
-    if w < need:
-        problems.append((where, f"the cell is {w:.4g} wide but must be at least {need:.4g} (two largest "
+    if not w >= need:
+        ws, needs = _width_text(w, need)
+        problems.append((where, f"the cell is {ws} wide but must be at least {needs} (two largest "
                                 f"diameters {4 * radius.max():.4g} + search margin {margin:.4g}): use more "
                                 "grains or a larger cell"))
+    elif dim == 2:
+        problems += _shear_width_problems(case, h, need, where)
     return problems
+
+
+def _shear_width_problems(case: Case, h: np.ndarray, need: float, where: str) -> list[tuple[str, str]]:
+    """A shear tilts the cell (up to h_xy / h_xx = 1/2 before each remap), which narrows it: a cell at the
+    minimum width would fail at the first rebuild of its shear stage (exit 1). Checked for the first stage
+    that shears, when every stage before it (and the stage itself) keeps the diagonal of h fixed, so that
+    the cell's size is known."""
+    from cdsim.config import StrainRateControl
+
+    a, b, tau0 = float(h[0, 0]), float(h[1, 1]), float(h[0, 1] / h[0, 0])
+    for k, stage in enumerate(case.stages):
+        ctl = stage.control
+        fixed = all(isinstance(ctl[c], StrainRateControl) and ctl[c].strain_rate == 0.0 for c in ("xx", "yy"))
+        if not fixed:
+            return []
+        xy = ctl["xy"]
+        if isinstance(xy, StrainRateControl) and xy.strain_rate == 0.0:
+            continue
+        u = stage.until
+        if not isinstance(xy, StrainRateControl) or not case.cell.remap:
+            gamma = math.inf
+        elif u.strain_xy is not None:
+            gamma = abs(u.strain_xy)
+        elif u.time is not None:
+            gamma = abs(xy.strain_rate) * u.time
+        elif u.steps is not None:
+            gamma = abs(xy.strain_rate) * (stage.dt or case.simulation.dt) * u.steps
+        else:
+            gamma = math.inf
+        # the remap brings the tilt back into [-1/2, 1/2] at the end of the step that passes it, so the
+        # detector (start of a step) never sees more than 1/2
+        cap = 0.5
+        tau = min(abs(tau0) + gamma * b / a, cap if case.cell.remap else math.inf)
+        if not math.isfinite(tau):
+            return []
+        w = float(min(b, 1.0 / math.sqrt(1.0 / a ** 2 + tau ** 2 / b ** 2)))
+        if w < need:
+            scale = need / w
+            ws, needs = _width_text(w, need)
+            return [(where, f"stages.{k} shears the cell up to a tilt h_xy/h_xx = {tau:.3g}"
+                            f"{' (then remapped)' if tau == cap else ''}, which narrows it to {ws}, below the "
+                            f"minimum width {needs}: make the cell at least {scale:.6g} times larger "
+                            f"(e.g. h_xx = {a * scale:.7g}, h_yy = {b * scale:.7g})")]
+        return []
+    return []
 
 
 def initial_state(case: Case, base_dir: Path | None = None) -> SimState:
     dim = case.dim
     if case.particles.from_ is not None:
-        st, _ = load_state(resolve_from_path(case, base_dir))
+        path = resolve_from_path(case, base_dir)
+        try:
+            st, _ = load_state(path)
+        except NotAStateError as e:
+            raise CaseError([("particles.from", str(e))]) from None
+        bad = state_problems(st, path)
+        if bad:
+            raise CaseError([("particles.from", b) for b in bad])
         if case.particles.density is not None:
             st.mass, st.inertia = grain_mass_inertia(st.radius, case.particles.density, dim)
         # a new case starts its clocks, strains and budgets at this state; velocities, contacts and
@@ -98,9 +204,17 @@ def initial_state(case: Case, base_dir: Path | None = None) -> SimState:
         st.energy_run = Energy()
         st.energy_stage = Energy()
     else:
-        radius, h, s = generate_sample(case.particles.radius, case.particles.count, dim, case.simulation.seed,
-                                       packing_fraction=case.cell.packing_fraction,
-                                       h=None if case.cell.h is None else np.array(case.cell.h, float))
+        # a sample that cannot be generated is bad input, named by its key (CaseError, exit 2)
+        try:
+            sample_radii(case.particles.radius, case.particles.count, np.random.default_rng(case.simulation.seed))
+        except GenerationError as e:
+            raise CaseError([("particles.radius", str(e))]) from None
+        try:
+            radius, h, s = generate_sample(case.particles.radius, case.particles.count, dim, case.simulation.seed,
+                                           packing_fraction=case.cell.packing_fraction,
+                                           h=None if case.cell.h is None else np.array(case.cell.h, float))
+        except GenerationError as e:
+            raise CaseError([("cell.h" if case.cell.h is not None else "cell.packing_fraction", str(e))]) from None
         n = radius.shape[0]
         mass, inertia = grain_mass_inertia(radius, case.particles.density, dim)
         v = np.zeros((n, dim))

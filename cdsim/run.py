@@ -12,6 +12,7 @@ Exit codes (documented in the README):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -37,7 +38,11 @@ from cdsim.step import Stepper, StepReport
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_LIMIT = 0, 1, 2, 3
 EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
-RUN_FILES = ("case.toml", "log.csv", "snapshots.h5", "snapshots.xdmf", "checkpoint.h5", "summary.json")
+RUN_FILES = ("case.toml", "log.csv", "snapshots.h5", "snapshots.xdmf", "checkpoint.h5", "summary.json",
+             "failed_state.h5", "error.txt")
+#: written when the divergence guard stops a run: the state after the failing step (checkpoint.h5 keeps
+#: the last good one)
+FAILED_STATE = "failed_state.h5"
 
 
 class RunInputError(Exception):
@@ -106,6 +111,13 @@ class _Signals:
 
 
 def prepare_run_dir(out_dir: Path, overwrite: bool) -> None:
+    try:
+        _prepare_run_dir(out_dir, overwrite)
+    except ValueError as e:  # e.g. an embedded NUL character in the path
+        raise RunInputError(f"output directory {str(out_dir)!r} is not a usable path: {e}") from None
+
+
+def _prepare_run_dir(out_dir: Path, overwrite: bool) -> None:
     if out_dir.exists() and not out_dir.is_dir():
         raise RunInputError(f"output directory {out_dir} exists and is not a folder")
     if out_dir.exists():
@@ -158,6 +170,11 @@ class Run:
         self.events = list(history.get("events", []))
         if history and not self.overrides:
             self.overrides = list(history.get("overrides", []))
+        # run-loop counters that shape the output between checkpoints (restored on resume, so that a
+        # resumed run writes the same log rows and snapshots as an uninterrupted one)
+        self.loop_state = dict(history.get("loop", {})) if resume_state is not None else {}
+        self.last_snap_strain: dict | None = None
+        self.last_checkpoint_step: int | None = None
 
     # ------------------------------------------------------------------ helpers
     def _strain(self, st: SimState, ref: np.ndarray) -> dict:
@@ -220,27 +237,26 @@ class Run:
         return {"stages": [r.__dict__ for r in self.stage_results], "events": self.events,
                 "started": self.started, "resumes": self.resumes,
                 "simulation_s": self.sim_s_before + (now - self.t_sim if hasattr(self, "t_sim") else 0.0),
-                "overrides": self.overrides}
+                "overrides": self.overrides,
+                "loop": {"unconverged": self.unconverged, "last_snap_strain": self.last_snap_strain}}
 
-    def _checkpoint(self, st: SimState) -> None:
-        save_state(st, self.out / "checkpoint.h5", case_toml=self.case_toml,
-                   extra={"run_history": json.dumps(self._history(), default=_json_default)})
+    def _checkpoint(self, st: SimState, path: Path | None = None, extra: dict | None = None) -> None:
+        """checkpoint.h5 (atomic replace); with ``path``, another file (failed_state.h5)."""
+        attrs = {"run_history": json.dumps(self._history(), default=_json_default), **(extra or {})}
+        save_state(st, path or self.out / "checkpoint.h5", case_toml=self.case_toml, extra=attrs)
+        if path is None:
+            self.last_checkpoint_step = st.step
 
     def _guard(self, st: SimState, rep: StepReport) -> None:
-        rmin = float(st.radius.min())
-        bad = None
-        if not np.all(np.isfinite(rep.sigma)) or not math.isfinite(rep.kinetic_energy):
-            bad = ("stress / kinetic energy", "NaN or Inf", "a singular configuration or an overflow; "
-                   "check the masses and dt")
-        elif not np.all(np.isfinite(st.h)) or np.linalg.det(st.h) <= 0:
-            bad = ("cell matrix h", "non-finite or collapsed", "cell.mass too small or a tensile target")
-        elif rep.max_overlap > 0.5 * rmin:
-            bad = ("max_overlap", f"{rep.max_overlap:.3g} m > half the smallest radius",
-                   "dt too large for the speeds (contacts missed), or max_iterations too low")
+        """The divergence guard, after every step: raises RunFailure naming the step, the quantity and the
+        likely cause. Thresholds (docs/run-folder.md, "Exit codes"): any NaN/Inf in the stress, the kinetic
+        energy or the cell; a cell of non-positive volume; an overlap deeper than half the smallest radius;
+        a grain moving farther than the largest radius in one step (runaway velocity)."""
+        bad = _divergence(st, rep, self.stepper.dt)
         if bad:
+            quantity, value, cause = bad
             raise RunFailure(f"step {st.step} (t = {st.time:.6g} s, stage '{self.case.stage_name(st.stage)}'): "
-                             f"{bad[0]} is {bad[1]}; likely cause: {bad[2]}. The last checkpoint "
-                             f"(checkpoint.h5) holds the last good state.")
+                             f"{quantity} {value}; likely cause: {cause}")
 
     # ------------------------------------------------------------------ the loop
     def execute(self) -> RunResult:
@@ -260,8 +276,10 @@ class Run:
                 else:
                     self._checkpoint(st)
                     code, status, message = self._interrupted(sig, st)
+            except RunInputError:
+                raise  # bad input found while setting up (no sample could be generated): exit 2, no summary
             except (RunFailure, CellTooSmallError) as e:
-                status, code, message = "failed", EXIT_FAILURE, str(e)
+                status, code, message = "failed", EXIT_FAILURE, str(e) + self._keep_failed_state(st)
             except Exception as e:  # an unexpected error: still a summary, and the traceback on disk
                 import traceback
 
@@ -278,10 +296,39 @@ class Run:
         _write_json_atomic(self.out / "summary.json", summary)
         return RunResult(code, status, message, self.out, summary)
 
+    def _keep_failed_state(self, st: SimState | None) -> str:
+        """After a run failure: the state after the failing step goes to failed_state.h5 (for diagnosis);
+        checkpoint.h5 is left as it was, the last good state. Returns the sentence for the message."""
+        if st is None or not hasattr(self, "case_toml"):
+            return ""
+        try:
+            self._checkpoint(st, self.out / FAILED_STATE, extra={"failure": "state after the failing step"})
+            kept = f"; state after the failing step: {FAILED_STATE}"
+        except Exception as e:  # noqa: BLE001 - a NaN state may not even be writable; the message matters more
+            kept = f"; the failing state could not be written ({e.__class__.__name__})"
+        last = (f"checkpoint.h5 (step {self.last_checkpoint_step})" if self.last_checkpoint_step is not None
+                else "none (no checkpoint was written)")
+        return f". Last good state: {last}{kept}"
+
+    def _write_failure_row(self, st: SimState, rep: StepReport) -> None:
+        """The log row of the step the guard stopped (event 'failed'), when its values can be formatted."""
+        try:
+            self.log.write(self._row(st, rep, "failed"))
+        except Exception:  # noqa: BLE001 - a singular cell may make the strains uncomputable
+            pass
+
     def _setup(self) -> SimState:
         case, dim, out = self.case, self.dim, self.out
         resuming = self.resume_state is not None
         if not resuming:
+            # the sample first: a case whose sample cannot be generated is bad input (exit 2) and gets no
+            # run files (only the empty folder, removed by run_case)
+            from cdsim.config import CaseError
+
+            try:
+                st0 = initial_state(case, self.base_dir)
+            except CaseError as e:
+                raise RunInputError("; ".join(f"{p}: {m}" if p else m for p, m in e.problems)) from None
             ov = "".join(f"\n#   --set {o}" for o in self.overrides)
             header = (f"# resolved by cdsim {__version__} from {self.case_source or '<memory>'}: every default "
                       f"made explicit{' (overrides:' + ov + ')' if ov else ''}\n")
@@ -292,21 +339,31 @@ class Run:
 
                 src = str(resolve_from_path(case, self.base_dir).resolve())
                 resolved = resolved.model_copy(update={"particles": case.particles.model_copy(update={"from_": src})})
-            dump_resolved(resolved, out / "case.toml", header)
+            tmp = out / "case.toml.tmp"
+            dump_resolved(resolved, tmp, header)
+            os.replace(tmp, out / "case.toml")
         self.case_toml = (out / "case.toml").read_text(encoding="utf-8")
-        st = self.resume_state if resuming else initial_state(case, self.base_dir)
+        st = self.resume_state if resuming else st0
         from cdsim.warmup import warmup
 
         self.jit_s = warmup(dim)
         self.t_sim = time.perf_counter()
         self.stepper = Stepper(case, st)
         resume_after = st.step if resuming else None
-        self.log = CsvLog(out / "log.csv", log_columns(dim), resume_after_step=resume_after)
         from cdsim.io.snapshots import SnapshotWriter
 
-        self.snaps = SnapshotWriter(out, dim, resume_after_step=resume_after)
+        try:
+            self.log = CsvLog(out / "log.csv", log_columns(dim), resume_after_step=resume_after)
+            self.snaps = SnapshotWriter(out, dim, resume_after_step=resume_after)
+        except (OSError, ValueError, KeyError) as e:
+            if not resuming:
+                raise
+            raise RunInputError(f"cannot resume {out}: {e}") from None
         if not resuming:
             self._snapshot(st, 0)
+            self._checkpoint(st)  # a last good state exists from the start (resume, divergence guard)
+        else:
+            self.last_checkpoint_step = st.step
         return st
 
     def _interrupted(self, sig: _Signals, st: SimState) -> tuple[int, str, str]:
@@ -347,12 +404,22 @@ class Run:
             targets = u.strains()
             pref = _pressure_scale(control)
             last_snap_strain = self._strain(st, st.h0_stage)
-            reason = None
             self.unconverged = 0
-            while reason is None:
+            if self.loop_state and st.stage_step > 0:  # resumed inside this stage: where the loop was
+                self.unconverged = int(self.loop_state.get("unconverged", 0))
+                last_snap_strain = self.loop_state.get("last_snap_strain") or last_snap_strain
+            self.loop_state = {}
+            self.last_snap_strain = last_snap_strain
+            reason = None
+            interrupted = False
+            while reason is None and not interrupted:
                 rep = self.stepper.step(st)
                 self.last_report = rep
-                self._guard(st, rep)
+                try:
+                    self._guard(st, rep)
+                except RunFailure:
+                    self._write_failure_row(st, rep)
+                    raise
                 if not rep.converged:
                     self.unconverged += 1
                 events = []
@@ -379,8 +446,10 @@ class Run:
                     reason = "limit"
                 elif u.max_steps is not None and st.stage_step >= u.max_steps:
                     reason = "limit"
-                if sig.received is not None:
-                    reason = reason or "interrupted"
+                # a signal stops the run after this step; it adds no log row, snapshot or event: what is
+                # written is exactly what the uninterrupted run writes up to here, so that the resumed
+                # run's files equal the uninterrupted run's (summary.json records the interruption)
+                interrupted = sig.received is not None and reason is None
                 if reason:
                     events.append(f"stage_end:{reason}")
                 # --- output
@@ -394,16 +463,17 @@ class Run:
                 if snap:
                     self._snapshot(st, k)
                     last_snap_strain = e_stage
-                if ck_every and st.step % ck_every == 0 and not reason:
+                    self.last_snap_strain = last_snap_strain
+                if ck_every and st.step % ck_every == 0 and not reason and not interrupted:
                     self._checkpoint(st)
                 if progress:
                     progress.update(st, rep, stage, e_stage)
             res.steps = st.stage_step
             res.time = st.stage_time
-            res.end_reason = reason
+            res.end_reason = reason or "interrupted"
             res.strain = self._strain(st, st.h0_stage)
             self.stage_results.append(res)
-            if reason == "interrupted":
+            if interrupted:
                 self._checkpoint(st)
                 return self._interrupted(sig, st)
             if reason == "limit":
@@ -421,6 +491,8 @@ class Run:
             st.stage = k + 1
             st.stage_step = 0
             self._checkpoint(st)
+            if sig.received is not None and k + 1 < len(case.stages):  # stop between two stages
+                return self._interrupted(sig, st)
         # over the whole run, resumed parts included
         limit_hit = [r.name for r in self.stage_results if r.end_reason == "limit"]
         if limit_hit:
@@ -444,7 +516,7 @@ class Run:
                     "run_dir": str(self.out), "status": status, "exit_code": code, "message": message,
                     "overrides": self.overrides, "started": self.started, "finished": _now(),
                     "hostname": platform.node(), "stages": [], "final": {}, "timings": {"jit_s": self.jit_s}}
-        if rep is not None:
+        if rep is not None and np.all(np.isfinite(st.h)) and np.linalg.det(st.h) > 0:
             sym = 0.5 * (rep.sigma + rep.sigma.T)
             p, q = stress_invariants(rep.sigma)
             final = {
@@ -455,7 +527,10 @@ class Run:
                 "max_overlap": rep.max_overlap, "iterations": rep.iterations, "residual": rep.residual,
             }
         final["h"] = st.h.tolist()
-        final["strain"] = self._strain(st, st.h0_run)
+        try:
+            final["strain"] = self._strain(st, st.h0_run)
+        except (ArithmeticError, np.linalg.LinAlgError, ValueError):
+            final["strain"] = {}
         sim_s = self.sim_s_before + (now - getattr(self, "t_sim", now))
         import h5py
         import numba
@@ -519,6 +594,56 @@ def _equilibrium(rep: StepReport, control: CellControl, u, st: SimState, pref: f
             return False
     dmean = 2.0 * float(st.radius.mean())
     return rep.translational_energy / st.n <= u.kinetic_tolerance * p_ref * dmean ** st.dim
+
+
+#: divergence guard: an overlap deeper than this fraction of the smallest radius stops the run
+GUARD_OVERLAP = 0.5
+#: divergence guard: a grain covering more than this fraction of the largest radius in one step stops the run
+GUARD_TRAVEL = 1.0
+
+
+def _divergence(st: SimState, rep: StepReport, dt: float) -> tuple[str, str, str] | None:
+    """(quantity, what is wrong with it, likely cause) if the step just taken diverged, else None.
+
+    Cheap: O(1) tests on the step report, plus one O(N) pass over the velocities only when the kinetic
+    energy allows a grain to be that fast (|v|^2 <= 2 KE_t / m_min)."""
+    sigma_ok = bool(np.all(np.isfinite(rep.sigma)))
+    if not sigma_ok or not (math.isfinite(rep.kinetic_energy) and math.isfinite(rep.cell_kinetic_energy)):
+        what = "the stress" if not sigma_ok else "the kinetic energy"
+        return (what, "is NaN or Inf",
+                "velocities overflowing (dt far too large for the speeds, or an impulse blow-up in the solver), "
+                "or a grain of zero or non-finite mass")
+    if not (np.all(np.isfinite(st.h)) and np.all(np.isfinite(st.hdot))):
+        return ("the cell matrix h (or its rate)", "is NaN or Inf",
+                "a stress-controlled cell far too light (cell.mass) or an imposed strain rate far too large for dt")
+    det = float(np.linalg.det(st.h))
+    diag = np.diag(st.h)
+    if det <= 0.0 or np.any(diag <= 0.0):
+        return ("the cell", f"has collapsed or turned inside out (diagonal of h {np.array2string(diag, precision=3)}, "
+                f"det h = {det:.3g})",
+                "an imposed strain rate with |rate| dt >= 1, or a stress-controlled cell far too light "
+                "(cell.mass) with cell.max_strain_rate raised")
+    rmin = float(st.radius.min())
+    if rep.max_overlap > GUARD_OVERLAP * rmin:
+        d = 2.0 * float(st.radius.mean())
+        return ("the largest overlap", f"is {rep.max_overlap:.3g} m ({rep.max_overlap / d:.3g} mean diameters), "
+                f"deeper than {GUARD_OVERLAP:g} x the smallest radius ({GUARD_OVERLAP * rmin:.3g} m)",
+                "contacts closing faster than the solver holds them: dt too large for the speeds, or too few "
+                "iterations (solver.max_iterations, solver.tolerance) for this packing")
+    rmax = float(st.radius.max())
+    lim = GUARD_TRAVEL * rmax
+    m_min = float(st.mass.min())
+    if m_min > 0 and 2.0 * rep.translational_energy / m_min * dt * dt > lim * lim:
+        speed = np.sqrt(np.einsum("ij,ij->i", st.v, st.v))
+        i = int(np.argmax(speed))
+        if speed[i] * dt > lim:
+            return ("runaway velocity:", f"grain {int(st.ids[i])} moves {speed[i] * dt:.3g} m in one step "
+                    f"(|v| = {speed[i]:.3g} m/s, dt = {dt:.3g} s), more than {GUARD_TRAVEL:g} x the largest "
+                    f"radius ({lim:.3g} m)",
+                    "energy fed in faster than it is dissipated: dt too large, a stress-controlled cell too light "
+                    "(cell.mass) or too fast (cell.max_strain_rate), or an impulse blow-up in the solver "
+                    "(see iterations and residual in log.csv)")
+    return None
 
 
 def _now() -> str:
@@ -595,9 +720,67 @@ def run_case(case: Case, out_dir: str | os.PathLike, *, overwrite: bool = False,
     """Run ``case`` into ``out_dir`` (created). Raises RunInputError for bad input (exit code 2).
     ``overrides`` (the --set strings that produced ``case``) are recorded in case.toml and summary.json."""
     out = Path(out_dir)
+    try:
+        created = not out.exists()
+    except ValueError:
+        created = False
     prepare_run_dir(out, overwrite)
-    return Run(case, out, quiet=quiet, case_source=case_source, base_dir=base_dir, progress=progress,
-               overrides=overrides).execute()
+    try:
+        return Run(case, out, quiet=quiet, case_source=case_source, base_dir=base_dir, progress=progress,
+                   overrides=overrides).execute()
+    except RunInputError:
+        if created:  # leave no trace of a run that could not start
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise
+
+
+def run_or_resume(case: Case, out_dir: str | os.PathLike, *, case_source: str = "", base_dir: Path | None = None,
+                  progress: bool = False, overrides: list[str] | None = None) -> RunResult:
+    """``cdsim run --resume``: continue the run in ``out_dir`` if it holds an unfinished run of this very case
+    (same resolved case; RunInputError if it holds another one), report a finished one as it is, else start
+    the run. Safe to repeat in a batch script until it exits with something other than 130/143."""
+    from cdsim.config import CaseError, load_case, resolved_dict
+    from cdsim.io.checkpoint import NotAStateError, load_state
+
+    out = Path(out_dir)
+    if not (out / "case.toml").exists():
+        return run_case(case, out, overwrite=False, case_source=case_source, base_dir=base_dir,
+                        progress=progress, overrides=overrides)
+    try:
+        theirs = load_case(out / "case.toml")
+    except CaseError as e:
+        raise RunInputError(f"{out / 'case.toml'}: {e}") from None
+
+    def comparable(c: Case) -> dict:
+        d = resolved_dict(c)
+        d.get("output", {}).pop("directory", None)
+        if c.particles.from_ is not None:
+            from cdsim.initial import resolve_from_path
+
+            src = Path(c.particles.from_)
+            d["particles"]["from"] = str((src if src.is_absolute() else resolve_from_path(c, base_dir)).resolve())
+        return d
+
+    if comparable(theirs) != comparable(case):
+        raise RunInputError(f"{out} holds a run of a different case (see {out / 'case.toml'}): choose another "
+                            "folder with -o, or pass --overwrite to replace it")
+    if not (out / "checkpoint.h5").exists():  # killed before its first checkpoint: start it again
+        return run_case(case, out, overwrite=True, case_source=case_source, base_dir=base_dir,
+                        progress=progress, overrides=overrides)
+    try:
+        st, _ = load_state(out / "checkpoint.h5")
+    except NotAStateError as e:
+        raise RunInputError(f"cannot resume: {e}") from None
+    if st.stage >= len(case.stages):
+        try:
+            summary = json.loads((out / "summary.json").read_text())
+        except (OSError, ValueError):
+            summary = {}
+        code = int(summary.get("exit_code", EXIT_OK))
+        return RunResult(code, summary.get("status", "completed"), f"{out}: finished before, nothing to do",
+                         out, summary)
+    return resume_run(out, progress=progress)
 
 
 def resume_run(run_dir: str | os.PathLike, *, progress: bool = False) -> RunResult:

@@ -17,6 +17,7 @@ arrays and does d x d algebra.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,13 +92,32 @@ class Stepper:
         self.max_it = int(sv.max_iterations)
         self.use_max = sv.criterion == "max"
         self.relax = float(sv.relaxation)
+        # solver variants (issue 6, docs/performance.md): contact order and threads; the defaults are the
+        # serial forward sweep of the Verlet order
+        self.order = str(getattr(sv, "order", "forward"))
+        self.threads = int(getattr(sv, "threads", 1))
+        if self.threads > 1:
+            import numba
+
+            numba.set_num_threads(min(self.threads, numba.config.NUMBA_NUM_THREADS))
+        # a frictionless scene runs the normal-only sweep (no u_t, W_tt, rotation): set False to measure it
+        self.skip_tangential = self.mu == 0.0
+        # benchmark instrumentation: wall time of the phases of the last step (detection, narrow phase,
+        # solve, rest) [s], and with stats=True the warm-start counts of the last step
+        self.stats = False
+        self.last_times = (0.0, 0.0, 0.0, 0.0)
+        self.n_warm = 0
+        self.n_warm_hit = 0
         rmean = float(state.radius.mean())
         det = case.detection
         self.margin = AUTO_MARGIN * rmean if det.margin == "auto" else float(det.margin)
         self.alert_fixed = None if det.alert == "auto" else float(det.alert)
         self.alert_floor = ALERT_FLOOR * rmean
-        self.overlap_tol = float(sv.overlap_tolerance) * 2.0 * rmean
-        self.detector = Detector(self.dim, state.n)
+        # the tolerance-induced overlap error per step grows with the tolerance: an allowance below it makes
+        # the pull-back fire every step and keeps a packing at rest jittering (docs/accuracy.md)
+        allowance = max(1e-4, self.tol) if sv.overlap_tolerance == "auto" else float(sv.overlap_tolerance)
+        self.overlap_tol = allowance * 2.0 * rmean
+        self.detector = Detector(self.dim, state.n, threads=self.threads)
         self.inv_mass = state.inv_mass
         self.inv_inertia = state.inv_inertia
         self.vol_grains = float(grain_volume(state.radius, self.dim).sum())
@@ -106,6 +126,9 @@ class Stepper:
         self.w_free = np.zeros_like(state.w)
         self.wraps = np.zeros((n, self.dim), np.int64)
         self.z_count = np.zeros(n, np.int64)
+        self.perm = np.zeros(0, np.int64)
+        self.bstart = np.zeros(self.threads + 2, np.int64)
+        self.part = np.zeros((self.threads, 4))
         self._alloc(max(16, 3 * n))
         self.control: CellControl | None = None
         self.dt = float(case.simulation.dt)
@@ -118,6 +141,10 @@ class Stepper:
         self.cj = np.zeros(cap, np.int32)
         (self.nx, self.ny, self.dsx, self.dsy, self.lx, self.ly, self.gap, self.rci, self.rcj, self.wn,
          self.wt, self.cn, self.ct, self.Pn, self.Pt, self.Jxx, self.Jxy, self.Jyy) = (f() for _ in range(18))
+        if self.order != "forward":
+            self.ident = np.arange(cap, dtype=np.int64)
+        if self.threads > 1:
+            self.perm = np.zeros(cap, np.int64)
 
     def set_stage(self, control: CellControl, dt: float) -> None:
         self.control = control
@@ -125,6 +152,7 @@ class Stepper:
 
     # ------------------------------------------------------------------ the step
     def step(self, st: SimState) -> StepReport:
+        t_start = time.perf_counter()
         ctl = self.control
         dt = self.dt
         d = self.dim
@@ -155,6 +183,7 @@ class Stepper:
             rebuilt = True
         if pairs.n > self.cap:
             self._alloc(int(pairs.n * 1.3) + 16)
+        t_det = time.perf_counter()
         # ---- cell: strain-controlled rates imposed, stress-controlled predicted (explicit kinetic part)
         cell_on = ctl.any_stress
         hdot_raw = ctl.free_hdot(hdot0, K0, V, h, hinv, dt)
@@ -176,13 +205,20 @@ class Stepper:
         cd2d.apply_impulses_2d(n_act, self.ci, self.cj, self.nx, self.ny, self.rci, self.rcj, self.Pn,
                                self.Pt, st.v, st.w, self.inv_mass, self.inv_inertia, cell_on, self.Jxx,
                                self.Jxy, self.Jyy, inv_mh, hdot_raw)
+        if self.skip_tangential:
+            cd2d.clear_tangential_2d(n_act, self.ci, self.cj, self.nx, self.ny, self.rci, self.rcj, self.Pt, st.v,
+                                     st.w, self.inv_mass, self.inv_inertia, cell_on, self.Jxx, self.Jxy, self.Jyy,
+                                     inv_mh, hdot_raw)
         cd2d.clip_cell_rate(hdot, hdot_raw, hbound)
+        if self.stats:
+            warm = self.Pn[:n_act] > 0.0
+            self.n_warm = int(np.count_nonzero(warm))
+        t_narrow = time.perf_counter()
         # ---- nonlinear Gauss-Seidel
-        iters, conv, crit = cd2d.nlgs_solve_2d(
-            n_act, self.ci, self.cj, self.nx, self.ny, self.dsx, self.dsy, self.rci, self.rcj, self.wn,
-            self.wt, self.cn, self.ct, self.Pn, self.Pt, self.mu, st.v, st.w, self.inv_mass,
-            self.inv_inertia, hdot, hdot_raw, hbound, cell_on, self.Jxx, self.Jxy, self.Jyy, inv_mh,
-            self.relax, self.tol, self.min_it, self.max_it, self.use_max)
+        iters, conv, crit = self._solve(st, n_act, hdot, hdot_raw, hbound, cell_on, inv_mh)
+        t_solve = time.perf_counter()
+        if self.stats:
+            self.n_warm_hit = int(np.count_nonzero(warm & (self.Pn[:n_act] > 0.0)))
         rate_limited = bool(cd2d.clip_cell_rate(hdot, hdot_raw, hbound))
         # ---- report of the solved step
         Mc = np.zeros((d, d))
@@ -244,6 +280,8 @@ class Stepper:
         sigma = M_int / V
         K1 = np.zeros((d, d))
         ke_t1, ke_r1, _, _ = kinetic_sums(st.v, st.w, st.mass, st.inertia, K1)
+        t_end = time.perf_counter()
+        self.last_times = (t_det - t_start, t_narrow - t_det, t_solve - t_narrow, t_end - t_solve)
         return StepReport(
             iterations=int(iters), converged=bool(conv), criterion=float(crit), residual=residual,
             residual_max=residual_max, n_active=int(n_act), n_contacts=int(n_pos), n_sliding=int(n_slide),
@@ -254,6 +292,24 @@ class Stepper:
             energy=e, rebuilt=rebuilt, remapped=remapped, rate_limited=rate_limited, alert=float(alert),
             drift=float(drift),
         )
+
+    def _solve(self, st: SimState, n_act: int, hdot, hdot_raw, hbound, cell_on: bool, inv_mh: float):
+        """The NLGS solve of step 5 with the selected variant; returns (iterations, converged, criterion)."""
+        args = (self.ci, self.cj, self.nx, self.ny, self.dsx, self.dsy, self.rci, self.rcj, self.wn, self.wt,
+                self.cn, self.ct, self.Pn, self.Pt, self.mu, st.v, st.w, self.inv_mass, self.inv_inertia)
+        if self.threads > 1 and not cell_on:
+            # exact GS sweeps, strips of grains swept concurrently (the cell body, when on, would couple them)
+            cd2d.strip_blocks_2d(n_act, self.ci, self.cj, st.s, self.threads, self.perm, self.bstart)
+            return cd2d.nlgs_solve_blocks_2d(n_act, self.perm, self.bstart, self.threads, self.part, *args, hdot,
+                                             hdot_raw, hbound, self.relax, self.tol, self.min_it, self.max_it,
+                                             self.use_max)
+        if self.order == "symmetric":
+            return cd2d.nlgs_solve_perm_2d(n_act, self.ident, self.order == "symmetric", *args, hdot, hdot_raw,
+                                           hbound, cell_on, self.Jxx, self.Jxy, self.Jyy, inv_mh, self.relax,
+                                           self.tol, self.min_it, self.max_it, self.use_max)
+        return cd2d.nlgs_solve_2d_auto(n_act, *args, hdot, hdot_raw, hbound, cell_on, self.Jxx, self.Jxy,
+                                       self.Jyy, inv_mh, self.relax, self.tol, self.min_it, self.max_it,
+                                       self.use_max, self.skip_tangential)
 
     def packing_fraction(self, st: SimState) -> float:
         return self.vol_grains / volume(st.h)

@@ -4,13 +4,13 @@ import json
 
 import pandas as pd
 import pytest
+from helpers import case_dict
 from typer.testing import CliRunner
 
 from cdsim.cli import app
 from cdsim.config import case_from_dict
 from cdsim.run import EXIT_LIMIT, run_case
 from cdsim.templates import TEMPLATES, template_text
-from helpers import case_dict
 
 ISO = {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}
 STRAIN = {"xx": {"strain_rate": -0.2}, "yy": {"strain_rate": -0.2}, "xy": {"strain_rate": 0.5}}

@@ -18,9 +18,10 @@ tiny cell (2-4 grains across) is searched correctly through all 3^d images witho
 Cost: counting sort O(N) + 3^d bins per particle -> O(N) per rebuild.
 """
 
+import numba
 import numpy as np
 
-from cdsim.core import jit
+from cdsim.core import jit, pjit
 
 
 @jit
@@ -158,3 +159,96 @@ def neighbour_offsets(d):
     """All 3^d integer offsets in {-1, 0, 1}^d, (3^d, d) int64."""
     grids = np.meshgrid(*([np.array([-1, 0, 1])] * d), indexing="ij")
     return np.stack([g.ravel() for g in grids], axis=1).astype(np.int64)
+
+
+
+@jit
+def _pairs_of_2d(oi, s, radius, h, nbins, margin, bin_of, order, bin_start, out_i, out_j, out_shift, at, write):
+    """2D, scalar-only body of candidate_pairs for grain i = order[oi]: pairs (i, j > i) with gap < margin in
+    the same order as candidate_pairs, written from row ``at`` when ``write`` (rows past the capacity are
+    counted, not written). Returns the count."""
+    nb0 = nbins[0]
+    nb1 = nbins[1]
+    h00 = h[0, 0]
+    h01 = h[0, 1]
+    h11 = h[1, 1]
+    i = order[oi]
+    b = bin_of[i]
+    a0 = b // nb1
+    a1 = b % nb1
+    ri = radius[i]
+    six = s[i, 0]
+    siy = s[i, 1]
+    count = 0
+    for o0 in range(-1, 2):
+        q0 = a0 + o0
+        sh0 = 0
+        if q0 < 0:
+            q0 += nb0
+            sh0 = -1
+        elif q0 >= nb0:
+            q0 -= nb0
+            sh0 = 1
+        for o1 in range(-1, 2):
+            q1 = a1 + o1
+            sh1 = 0
+            if q1 < 0:
+                q1 += nb1
+                sh1 = -1
+            elif q1 >= nb1:
+                q1 -= nb1
+                sh1 = 1
+            nbid = q0 * nb1 + q1
+            for p in range(bin_start[nbid], bin_start[nbid + 1]):
+                j = order[p]
+                if j <= i:
+                    continue
+                dx = s[j, 0] + sh0 - six
+                dy = s[j, 1] + sh1 - siy
+                lx = h00 * dx + h01 * dy
+                ly = h11 * dy
+                reach = ri + radius[j] + margin
+                if lx * lx + ly * ly < reach * reach:
+                    if write and at + count < out_i.shape[0]:
+                        out_i[at + count] = i
+                        out_j[at + count] = j
+                        out_shift[at + count, 0] = sh0
+                        out_shift[at + count, 1] = sh1
+                    count += 1
+    return count
+
+
+@jit
+def candidate_pairs_2d(s, radius, h, nbins, margin, bin_of, bin_start, order, out_i, out_j, out_shift):
+    """candidate_pairs specialised to d = 2 (scalars instead of d-loops): identical output. Mutates out_*.
+    Returns the number of pairs (> capacity: regrow and call again; the arrays then hold the first rows)."""
+    N = s.shape[0]
+    count = 0
+    for oi in range(N):
+        count += _pairs_of_2d(oi, s, radius, h, nbins, margin, bin_of, order, bin_start, out_i, out_j, out_shift,
+                              count, True)
+    return count
+
+
+@pjit
+def candidate_pairs_parallel_2d(s, radius, h, nbins, margin, bin_of, bin_start, order, counts,
+                                out_i, out_j, out_shift):
+    """Two-pass parallel candidate_pairs_2d (numba prange over grains): count per grain, prefix sum, fill.
+    The output (rows and their order) is identical to candidate_pairs, for any thread count.
+    Mutates counts (N + 1,) and out_*. Returns the number of pairs; if it exceeds the capacity nothing is
+    written (regrow and call again)."""
+    N = s.shape[0]
+    cap = out_i.shape[0]
+    for oi in numba.prange(N):
+        counts[oi + 1] = _pairs_of_2d(oi, s, radius, h, nbins, margin, bin_of, order, bin_start,
+                                      out_i, out_j, out_shift, 0, False)
+    counts[0] = 0
+    for oi in range(N):
+        counts[oi + 1] += counts[oi]
+    total = counts[N]
+    if total > cap:
+        return total
+    for oi in numba.prange(N):
+        _pairs_of_2d(oi, s, radius, h, nbins, margin, bin_of, order, bin_start, out_i, out_j, out_shift,
+                     counts[oi], True)
+    return total

@@ -37,9 +37,10 @@ J = ds for the usual controls), which changes the affine term hdot ds at every o
 
 import math
 
+import numba
 import numpy as np
 
-from cdsim.core import jit
+from cdsim.core import jit, pjit
 
 
 @jit
@@ -367,3 +368,338 @@ def store_warm_start(n, k_pair, Pn, Pt, pairPn, pairPt):
         p = k_pair[k]
         pairPn[p] = Pn[k]
         pairPt[p] = Pt[k]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Solver variants (issue 6). The default path above is unchanged; these are selected by
+# solver.order / solver.threads (cdsim/step.py) or called by the benchmarks.
+
+
+@jit
+def nlgs_sweep_2d_n(n, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, cn, Pn, Pt, v, inv_m,
+                    hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax):
+    """Frictionless forward sweep (mu = 0): updates Pn, v (and hdot, hdot_raw) in place; Pt is set to 0.
+
+    The same exact local solution as nlgs_sweep_2d with mu = 0 (Pt = clip(., -0, 0) = 0, so no tangential
+    impulse and no rotation), without computing u_t, W_tt or touching w. Returns the same tuple.
+    """
+    dsq = 0.0
+    dmax = 0.0
+    sum_pn = 0.0
+    n_pos = 0
+    h00 = hdot[0, 0]
+    h01 = hdot[0, 1]
+    h11 = hdot[1, 1]
+    b00 = hbound[0, 0]
+    b01 = hbound[0, 1]
+    b11 = hbound[1, 1]
+    for k in range(n):
+        i = ci[k]
+        j = cj[k]
+        nxk = nx[k]
+        nyk = ny[k]
+        ddx = dsx[k]
+        ddy = dsy[k]
+        un = (v[j, 0] - v[i, 0] + h00 * ddx + h01 * ddy) * nxk + (v[j, 1] - v[i, 1] + h11 * ddy) * nyk
+        pn0 = Pn[k]
+        pn = max(pn0 - relax * (un - cn[k]) * wn[k], 0.0)
+        sum_pn += pn
+        n_pos += pn > 0.0
+        dpn = pn - pn0
+        Pn[k] = pn
+        ch = dpn * dpn
+        dsq += ch
+        dmax = max(dmax, ch)
+        px = dpn * nxk
+        py = dpn * nyk
+        imj = inv_m[j]
+        imi = inv_m[i]
+        v[j, 0] += px * imj
+        v[j, 1] += py * imj
+        v[i, 0] -= px * imi
+        v[i, 1] -= py * imi
+        if cell_on:
+            r00 = hdot_raw[0, 0] + px * Jxx[k] * inv_mh
+            r01 = hdot_raw[0, 1] + px * Jxy[k] * inv_mh
+            r11 = hdot_raw[1, 1] + py * Jyy[k] * inv_mh
+            hdot_raw[0, 0] = r00
+            hdot_raw[0, 1] = r01
+            hdot_raw[1, 1] = r11
+            h00 = min(max(r00, -b00), b00)
+            h01 = min(max(r01, -b01), b01)
+            h11 = min(max(r11, -b11), b11)
+    if cell_on:
+        hdot[0, 0] = h00
+        hdot[0, 1] = h01
+        hdot[1, 1] = h11
+    return dsq, math.sqrt(dmax), sum_pn, n_pos
+
+
+@jit
+def clear_tangential_2d(n, ci, cj, nx, ny, rci, rcj, Pt, v, w, inv_m, inv_I, cell_on, Jxx, Jxy, Jyy, inv_mh,
+                        hdot_raw):
+    """Remove a leftover tangential warm start (mu = 0 scene started from a frictional state): Pt <- 0 with
+    its impulse taken off v, w (and hdot_raw). Mutates Pt, v, w, hdot_raw. Returns the number cleared."""
+    m = 0
+    for k in range(n):
+        pt = Pt[k]
+        if pt == 0.0:
+            continue
+        m += 1
+        i = ci[k]
+        j = cj[k]
+        px = pt * ny[k]
+        py = -pt * nx[k]
+        v[j, 0] += px * inv_m[j]
+        v[j, 1] += py * inv_m[j]
+        v[i, 0] -= px * inv_m[i]
+        v[i, 1] -= py * inv_m[i]
+        w[j] += rcj[k] * pt * inv_I[j]
+        w[i] += rci[k] * pt * inv_I[i]
+        if cell_on:
+            hdot_raw[0, 0] += px * Jxx[k] * inv_mh
+            hdot_raw[0, 1] += px * Jxy[k] * inv_mh
+            hdot_raw[1, 1] += py * Jyy[k] * inv_mh
+        Pt[k] = 0.0
+    return m
+
+
+@jit
+def nlgs_solve_2d_auto(n, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt, mu, v, w, inv_m, inv_I,
+                       hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax,
+                       tol, min_it, max_it, use_max, skip_tangential):
+    """nlgs_solve_2d, with the frictionless sweep when skip_tangential (requires mu = 0 and Pt = 0 on entry,
+    see clear_tangential_2d): mutates Pn, Pt, v, w, hdot, hdot_raw. Returns (iterations, converged, criterion)."""
+    if not skip_tangential:
+        return nlgs_solve_2d(n, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt, mu, v, w, inv_m,
+                             inv_I, hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax,
+                             tol, min_it, max_it, use_max)
+    it = 0
+    crit = np.inf
+    converged = False
+    if n == 0:
+        return 0, True, 0.0
+    while it < max_it:
+        dsq, dmax, sum_pn, n_pos = nlgs_sweep_2d_n(
+            n, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, cn, Pn, Pt, v, inv_m,
+            hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax)
+        it += 1
+        if n_pos > 0:
+            mean_pn = sum_pn / n_pos
+            change = dmax if use_max else math.sqrt(dsq / n_pos)
+            crit = change / mean_pn
+        else:
+            crit = 0.0 if dsq == 0.0 else np.inf
+        if it >= min_it and crit < tol:
+            converged = True
+            break
+    return it, converged, crit
+
+
+@jit
+def nlgs_sweep_perm_2d(q0, q1, dq, perm, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt, mu, v, w,
+                       inv_m, inv_I, hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax):
+    """One Gauss-Seidel sweep over contacts perm[q] for q in range(q0, q1, dq) (dq = +1 or -1): the same
+    local update as nlgs_sweep_2d in another order. Mutates Pn, Pt, v, w (hdot, hdot_raw when cell_on).
+    Returns (sum of squared changes, largest squared change, sum of Pn, number with Pn > 0)."""
+    dsq = 0.0
+    dmax = 0.0
+    sum_pn = 0.0
+    n_pos = 0
+    h00 = hdot[0, 0]
+    h01 = hdot[0, 1]
+    h11 = hdot[1, 1]
+    b00 = hbound[0, 0]
+    b01 = hbound[0, 1]
+    b11 = hbound[1, 1]
+    for q in range(q0, q1, dq):
+        k = perm[q]
+        i = ci[k]
+        j = cj[k]
+        nxk = nx[k]
+        nyk = ny[k]
+        ddx = dsx[k]
+        ddy = dsy[k]
+        dvx = v[j, 0] - v[i, 0] + h00 * ddx + h01 * ddy
+        dvy = v[j, 1] - v[i, 1] + h11 * ddy
+        un = dvx * nxk + dvy * nyk
+        ut = -dvx * nyk + dvy * nxk - (rci[k] * w[i] + rcj[k] * w[j])
+        pn0 = Pn[k]
+        pt0 = Pt[k]
+        pn = max(pn0 - relax * (un - cn[k]) * wn[k], 0.0)
+        lim = mu * pn
+        pt = min(max(pt0 - relax * (ut + ct[k]) * wt[k], -lim), lim)
+        sum_pn += pn
+        n_pos += pn > 0.0
+        dpn = pn - pn0
+        dpt = pt - pt0
+        Pn[k] = pn
+        Pt[k] = pt
+        ch = dpn * dpn + dpt * dpt
+        dsq += ch
+        dmax = max(dmax, ch)
+        px = dpn * nxk - dpt * nyk
+        py = dpn * nyk + dpt * nxk
+        imj = inv_m[j]
+        imi = inv_m[i]
+        v[j, 0] += px * imj
+        v[j, 1] += py * imj
+        v[i, 0] -= px * imi
+        v[i, 1] -= py * imi
+        w[j] -= rcj[k] * dpt * inv_I[j]
+        w[i] -= rci[k] * dpt * inv_I[i]
+        if cell_on:
+            r00 = hdot_raw[0, 0] + px * Jxx[k] * inv_mh
+            r01 = hdot_raw[0, 1] + px * Jxy[k] * inv_mh
+            r11 = hdot_raw[1, 1] + py * Jyy[k] * inv_mh
+            hdot_raw[0, 0] = r00
+            hdot_raw[0, 1] = r01
+            hdot_raw[1, 1] = r11
+            h00 = min(max(r00, -b00), b00)
+            h01 = min(max(r01, -b01), b01)
+            h11 = min(max(r11, -b11), b11)
+    if cell_on:
+        hdot[0, 0] = h00
+        hdot[0, 1] = h01
+        hdot[1, 1] = h11
+    return dsq, dmax, sum_pn, n_pos
+
+
+@jit
+def strip_blocks_2d(n, ci, cj, s, nblocks, perm, bstart):
+    """Order the n contacts for the block-parallel sweep: block b (< nblocks) holds the contacts whose two
+    grains both lie in the reduced strip b/nblocks <= s_x < (b+1)/nblocks, block nblocks the others
+    (interface). Blocks touch disjoint grains, so sweeping them concurrently is an exact Gauss-Seidel sweep
+    in the order (block 0, ..., block nblocks-1, interface). Stable (original order inside a block).
+    Mutates perm (n,) and bstart (nblocks + 2,). Returns the number of interface contacts."""
+    for b in range(nblocks + 2):
+        bstart[b] = 0
+    for k in range(n):
+        a = min(int(s[ci[k], 0] * nblocks), nblocks - 1)
+        c = min(int(s[cj[k], 0] * nblocks), nblocks - 1)
+        key = a if a == c else nblocks
+        bstart[key + 1] += 1
+    for b in range(nblocks + 1):
+        bstart[b + 1] += bstart[b]
+    fill = bstart[:nblocks + 1].copy()
+    for k in range(n):
+        a = min(int(s[ci[k], 0] * nblocks), nblocks - 1)
+        c = min(int(s[cj[k], 0] * nblocks), nblocks - 1)
+        key = a if a == c else nblocks
+        perm[fill[key]] = k
+        fill[key] += 1
+    return bstart[nblocks + 1] - bstart[nblocks]
+
+
+@jit
+def nlgs_solve_perm_2d(n, perm, symmetric, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt, mu, v, w,
+                       inv_m, inv_I, hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax,
+                       tol, min_it, max_it, use_max):
+    """Serial NLGS over the contacts in the order perm (symmetric: alternately forward and backward
+    sweeps, i.e. symmetric Gauss-Seidel), same stopping rule as nlgs_solve_2d. Mutates Pn, Pt, v, w,
+    hdot, hdot_raw. Returns (iterations, converged, criterion)."""
+    it = 0
+    crit = np.inf
+    converged = False
+    if n == 0:
+        return 0, True, 0.0
+    while it < max_it:
+        if symmetric and it % 2 == 1:
+            dsq, dmax, sum_pn, n_pos = nlgs_sweep_perm_2d(
+                n - 1, -1, -1, perm, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt, mu, v, w,
+                inv_m, inv_I, hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax)
+        else:
+            dsq, dmax, sum_pn, n_pos = nlgs_sweep_perm_2d(
+                0, n, 1, perm, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt, mu, v, w,
+                inv_m, inv_I, hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax)
+        it += 1
+        if n_pos > 0:
+            mean_pn = sum_pn / n_pos
+            change = math.sqrt(dmax) if use_max else math.sqrt(dsq / n_pos)
+            crit = change / mean_pn
+        else:
+            crit = 0.0 if dsq == 0.0 else np.inf
+        if it >= min_it and crit < tol:
+            converged = True
+            break
+    return it, converged, crit
+
+
+@pjit
+def nlgs_solve_blocks_2d(n, perm, bstart, nblocks, part, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct,
+                         Pn, Pt, mu, v, w, inv_m, inv_I, hdot, hdot_raw, hbound, relax, tol, min_it, max_it,
+                         use_max):
+    """Block-parallel NLGS (cell_on = False only: no cell body shared by the blocks): the blocks of
+    strip_blocks_2d are swept concurrently (prange), then the interface contacts serially. Each sweep is an
+    exact Gauss-Seidel sweep, so the iterates equal those of nlgs_solve_perm_2d(perm) bit for bit, for any
+    thread count. part (nblocks, 4) is work space. Mutates Pn, Pt, v, w, part.
+    Returns (iterations, converged, criterion)."""
+    it = 0
+    crit = np.inf
+    converged = False
+    if n == 0:
+        return 0, True, 0.0
+    zJ = np.zeros(1)
+    while it < max_it:
+        for b in numba.prange(nblocks):
+            r0, r1, r2, r3 = nlgs_sweep_perm_2d(
+                bstart[b], bstart[b + 1], 1, perm, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt,
+                mu, v, w, inv_m, inv_I, hdot, hdot_raw, hbound, False, zJ, zJ, zJ, 0.0, relax)
+            part[b, 0] = r0
+            part[b, 1] = r1
+            part[b, 2] = r2
+            part[b, 3] = r3
+        dsq, dmax, sum_pn, n_pos = nlgs_sweep_perm_2d(
+            bstart[nblocks], bstart[nblocks + 1], 1, perm, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct,
+            Pn, Pt, mu, v, w, inv_m, inv_I, hdot, hdot_raw, hbound, False, zJ, zJ, zJ, 0.0, relax)
+        for b in range(nblocks):  # fixed order: deterministic
+            dsq += part[b, 0]
+            dmax = max(dmax, part[b, 1])
+            sum_pn += part[b, 2]
+            n_pos += int(part[b, 3])
+        it += 1
+        if n_pos > 0:
+            mean_pn = sum_pn / n_pos
+            change = math.sqrt(dmax) if use_max else math.sqrt(dsq / n_pos)
+            crit = change / mean_pn
+        else:
+            crit = 0.0 if dsq == 0.0 else np.inf
+        if it >= min_it and crit < tol:
+            converged = True
+            break
+    return it, converged, crit
+
+
+@jit
+def natural_residual_2d(n, ci, cj, nx, ny, dsx, dsy, rci, rcj, cn, ct, Pn, Pt, mu, v, w, hdot):
+    """Solver-independent natural-map residual of the Coulomb problem at the current velocities, in the
+    Siconos convention (De Saxce modified velocity): with u_n' = u_n - c_n, u_t' = u_t + c_t and
+    y = r - (u_n' + mu |u_t'|, u_t'), e_c = r_c - Proj_K(y) (K the cone |r_t| <= mu r_n).
+    Returns sum_c |e_c|^2 (velocity units: compare with the same formula on W r + q). Mutates nothing."""
+    h00 = hdot[0, 0]
+    h01 = hdot[0, 1]
+    h11 = hdot[1, 1]
+    tot = 0.0
+    for k in range(n):
+        i = ci[k]
+        j = cj[k]
+        nxk = nx[k]
+        nyk = ny[k]
+        dvx = v[j, 0] - v[i, 0] + h00 * dsx[k] + h01 * dsy[k]
+        dvy = v[j, 1] - v[i, 1] + h11 * dsy[k]
+        un = dvx * nxk + dvy * nyk - cn[k]
+        ut = -dvx * nyk + dvy * nxk - (rci[k] * w[i] + rcj[k] * w[j]) + ct[k]
+        yn = Pn[k] - (un + mu * abs(ut))
+        yt = Pt[k] - ut
+        at = abs(yt)
+        if at <= mu * yn:
+            pn_ = yn
+            pt_ = yt
+        elif mu * at <= -yn:
+            pn_ = 0.0
+            pt_ = 0.0
+        else:
+            pn_ = (yn + mu * at) / (1.0 + mu * mu)
+            pt_ = mu * pn_ * (1.0 if yt > 0.0 else -1.0)
+        tot += (Pn[k] - pn_) ** 2 + (Pt[k] - pt_) ** 2
+    return tot

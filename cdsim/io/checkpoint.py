@@ -72,16 +72,29 @@ def save_state(st: SimState, path: str | os.PathLike, case_toml: str = "", extra
 def load_state(path: str | os.PathLike) -> tuple[SimState, dict]:
     """Read a checkpoint. Returns (state, attributes). Raises NotAStateError with a clear reason."""
     path = Path(path)
-    if not path.exists():
+    try:
+        exists, is_dir = path.exists(), path.is_dir()
+    except (OSError, ValueError) as e:  # e.g. an embedded NUL character
+        raise NotAStateError(f"{str(path)!r}: not a usable path ({e})") from None
+    if not exists:
         raise NotAStateError(f"{path}: no such file")
+    if is_dir:
+        raise NotAStateError(f"{path}: a folder, not a checkpoint file (a run folder's state is <run>/checkpoint.h5)")
     try:
         f = h5py.File(path, "r")
     except OSError as e:
         raise NotAStateError(f"{path}: not an HDF5 file ({e.__class__.__name__})") from None
     with f:
-        if f.attrs.get("format") != FORMAT:
-            raise NotAStateError(f"{path}: an HDF5 file but not a cdsim state (no format='{FORMAT}' attribute)")
-        ver = int(f.attrs.get("format_version", -1))
+        fmt = f.attrs.get("format")
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode(errors="replace")
+        if fmt != FORMAT:
+            what = "a cdsim snapshot file" if str(fmt).startswith("cdsim-snapshot") else "an HDF5 file"
+            raise NotAStateError(f"{path}: {what} but not a cdsim state (no format='{FORMAT}' attribute)")
+        try:
+            ver = int(f.attrs.get("format_version", -1))
+        except (TypeError, ValueError):
+            ver = -1
         if ver != FORMAT_VERSION:
             raise NotAStateError(f"{path}: cdsim state format {ver}, this cdsim reads {FORMAT_VERSION}")
         try:
@@ -107,6 +120,8 @@ def load_state(path: str | os.PathLike) -> tuple[SimState, dict]:
                 else str(f["case_toml"][()])
         except KeyError as e:
             raise NotAStateError(f"{path}: incomplete cdsim state (missing {e})") from None
+        except (ValueError, TypeError, OSError) as e:
+            raise NotAStateError(f"{path}: damaged cdsim state ({e.__class__.__name__}: {e})") from None
     for k in ("step", "stage", "stage_step", "n_remaps", "n_rebuilds", "eq_hold"):
         scal[k] = int(scal[k])
     st = SimState(dim=dim, pairs=pl, energy_run=ens["energy_run"], energy_stage=ens["energy_stage"], **kw, **scal)

@@ -1,8 +1,9 @@
 """log.csv: one row per log interval over all stages, fixed columns, flushed row by row.
 
 Each row is written with a single write() and flushed, so a killed run leaves every earlier row intact
-(the OS keeps what was written even if the process dies). On resume the rows after the checkpoint's
-step are dropped, so the log of a resumed run is the log of the uninterrupted one.
+(the OS keeps what was written even if the process dies; at worst the last line is incomplete). On resume
+the rows after the checkpoint's step (and an incomplete last line) are dropped, so the log of a resumed run
+is the log of the uninterrupted one (but the wall_time column).
 """
 
 from __future__ import annotations
@@ -30,15 +31,7 @@ class CsvLog:
         self.path = Path(path)
         self.columns = list(columns)
         if resume_after_step is not None and self.path.exists():
-            kept = []
-            with open(self.path, newline="", encoding="utf-8") as f:
-                reader = csv.reader(f)
-                header = next(reader, None)
-                if header != self.columns:
-                    raise ValueError(f"{self.path}: columns differ from this run's; cannot resume into it")
-                for row in reader:
-                    if row and int(row[0]) <= resume_after_step:
-                        kept.append(row)
+            kept = self._rows_up_to(int(resume_after_step))
             tmp = self.path.with_name(self.path.name + ".tmp")
             with open(tmp, "w", newline="", encoding="utf-8") as f:
                 w = csv.writer(f, lineterminator="\n")
@@ -49,6 +42,27 @@ class CsvLog:
         else:
             self._f = open(self.path, "w", encoding="utf-8", newline="")
             self._write_line(self.columns)
+
+    def _rows_up_to(self, last_step: int) -> list[list[str]]:
+        """The complete rows of the existing log with step <= last_step. A killed run may have left a
+        partial last line (no newline): it is dropped, as is any row of the wrong width."""
+        text = self.path.read_bytes().decode("utf-8", errors="replace")
+        text = text[: text.rfind("\n") + 1]  # only complete lines
+        reader = csv.reader(io.StringIO(text, newline=""))
+        header = next(reader, None)
+        if header != self.columns:
+            raise ValueError(f"{self.path}: columns differ from this run's; cannot resume into it")
+        kept = []
+        for row in reader:
+            if len(row) != len(self.columns):
+                continue
+            try:
+                step = int(row[0])
+            except ValueError:
+                continue
+            if step <= last_step:
+                kept.append(row)
+        return kept
 
     def _write_line(self, values) -> None:
         buf = io.StringIO()

@@ -125,6 +125,53 @@ class _Frame:
     has_hdot: bool = False
 
 
+class _FrameTable:
+    """The frames of the series as numpy columns (about 60 bytes per frame, no per-frame Python objects),
+    so that a writer's memory stays flat over series of 10^5 frames. Indexing gives a :class:`_Frame`."""
+
+    _COLUMNS = (("step", np.int64), ("time", np.float64), ("stage", np.int64), ("n_particles", np.int64),
+                ("n_contacts", np.int64), ("n_corners", np.int64), ("n_edges", np.int64),
+                ("has_mass", np.bool_), ("has_hdot", np.bool_))
+
+    def __init__(self, frames: Iterable[_Frame] = ()):
+        self._n = 0
+        self._cols = {name: np.zeros(16, dtype) for name, dtype in self._COLUMNS}
+        for fr in frames:
+            self.append(fr)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, fr: _Frame) -> None:
+        if fr.index != self._n:
+            raise ValueError(f"frame index {fr.index} does not follow {self._n - 1}")
+        cap = len(self._cols["step"])
+        if self._n == cap:
+            for name, col in self._cols.items():
+                grown = np.zeros(2 * cap, col.dtype)
+                grown[:cap] = col
+                self._cols[name] = grown
+        for name, _ in self._COLUMNS:
+            self._cols[name][self._n] = getattr(fr, name)
+        self._n += 1
+
+    def truncate(self, n: int) -> None:
+        self._n = min(self._n, int(n))
+
+    def column(self, name: str) -> np.ndarray:
+        return self._cols[name][: self._n]
+
+    def __getitem__(self, k: int) -> _Frame:
+        if k < 0:
+            k += self._n
+        if not 0 <= k < self._n:
+            raise IndexError(k)
+        return _Frame(k, *(self._cols[name][k].item() for name, _ in self._COLUMNS))
+
+    def __iter__(self):
+        return (self[k] for k in range(self._n))
+
+
 # --------------------------------------------------------------------------- file helpers
 
 
@@ -142,6 +189,37 @@ def _commit(tmp: Path, final: Path) -> None:
     _fsync_path(tmp)
     os.replace(tmp, final)
     _fsync_path(final.parent)
+
+
+def _copy_bytes(src, dst, nbytes: int) -> None:
+    """Copy the first ``nbytes`` of the open binary file ``src`` to ``dst`` (copy_file_range when the OS has
+    it, else 1 MiB chunks)."""
+    src.seek(0)
+    dst.flush()
+    left = nbytes
+    if hasattr(os, "copy_file_range"):
+        try:
+            off_in, off_out = 0, dst.tell()
+            while left > 0:
+                n = os.copy_file_range(src.fileno(), dst.fileno(), left, off_in, off_out)
+                if n == 0:
+                    break
+                off_in += n
+                off_out += n
+                left -= n
+            dst.seek(off_out)
+            if left == 0:
+                return
+            src.seek(off_in)
+        except OSError:
+            src.seek(nbytes - left)
+            dst.seek(0, os.SEEK_END)
+    while left > 0:
+        chunk = src.read(min(left, 1 << 20))
+        if not chunk:
+            raise OSError("the file to copy is shorter than expected")
+        dst.write(chunk)
+        left -= len(chunk)
 
 
 def _unlink_quietly(path: Path) -> None:
@@ -372,12 +450,11 @@ class SnapshotWriter:
         self._closed = False
         if resume_after_step is None:
             self.frames_dir.mkdir(exist_ok=True)
-            self._frames: list[_Frame] = []
+            self._frames = _FrameTable()
         else:
-            self._frames = self._reopen(int(resume_after_step))
-        self._xml = [_frame_xml(fr, self.dim) for fr in self._frames]
+            self._frames = _FrameTable(self._reopen(int(resume_after_step)))
         # Indexes first, then delete what they no longer list: a crash in between leaves only orphans.
-        self._write_indexes(self._frames, self._xml, shrinking=True)
+        self._write_indexes(shrinking=True)
         self._remove_unlisted_files()
 
     # -- public API ----------------------------------------------------------------------
@@ -500,10 +577,12 @@ class SnapshotWriter:
 
         frame = _Frame(index, step, time, stage, n, nc, corners.shape[0], edges.shape[0], ms is not None,
                        hd is not None)
-        frames = [*self._frames, frame]
-        xml = [*self._xml, _frame_xml(frame, d)]
-        self._write_indexes(frames, xml)
-        self._frames, self._xml = frames, xml
+        self._frames.append(frame)
+        try:
+            self._write_indexes()
+        except BaseException:
+            self._frames.truncate(index)  # the series on record stays the one on disk
+            raise
 
     def flush(self) -> None:
         """Make sure everything written so far is on disk.
@@ -568,21 +647,22 @@ class SnapshotWriter:
         self.frames_dir.mkdir(exist_ok=True)
         return frames
 
-    def _write_indexes(self, frames: list[_Frame], xml: list[str], shrinking: bool = False) -> None:
-        """Atomically rewrite both indexes so that they list exactly ``frames``.
+    def _write_indexes(self, shrinking: bool = False) -> None:
+        """Atomically rewrite both indexes so that they list exactly ``self._frames``.
 
         Invariant kept at every instant: the frames the .xdmf lists are a prefix of those the
-        master lists, and every listed frame file exists. So when appending, the master goes first;
-        when dropping frames (``shrinking``: new series, resume), the .xdmf goes first.
+        master lists, and every listed frame file exists. So when appending (the last frame is new),
+        the master goes first; when dropping frames (``shrinking``: new series, resume), the .xdmf goes
+        first.
         """
         if shrinking:
-            self._write_xdmf(xml)
-            self._write_master(frames)
+            self._write_xdmf(append=False)
+            self._write_master(self._frames)
         else:
-            self._write_master(frames)
-            self._write_xdmf(xml)
+            self._write_master(self._frames)
+            self._write_xdmf(append=True)
 
-    def _write_master(self, frames: list[_Frame]) -> None:
+    def _write_master(self, frames: _FrameTable) -> None:
         tmp = self.master_path.with_name(MASTER_NAME + _TMP_SUFFIX)
         with h5py.File(tmp, "w") as f:
             f.attrs.update(
@@ -590,28 +670,48 @@ class SnapshotWriter:
             )
             group = f.create_group("frames")  # keep a reference: its id must stay open
             links = group.id.links
-            for fr in frames:  # = group[name] = h5py.ExternalLink(path, "/"), 3x faster for long series
-                links.create_external(f"{fr.index:06d}".encode(), _frame_relpath(fr.index).encode(), b"/")
-            f["step"] = np.array([fr.step for fr in frames], dtype=np.int64)
-            f["time"] = np.array([fr.time for fr in frames], dtype=np.float64)
-            f["stage"] = np.array([fr.stage for fr in frames], dtype=np.int64)
-            f["n_particles"] = np.array([fr.n_particles for fr in frames], dtype=np.int64)
-            f["n_contacts"] = np.array([fr.n_contacts for fr in frames], dtype=np.int64)
+            for index in range(len(frames)):  # = group[name] = h5py.ExternalLink(path, "/"), 3x faster
+                links.create_external(f"{index:06d}".encode(), _frame_relpath(index).encode(), b"/")
+            for name in ("step", "time", "stage", "n_particles", "n_contacts"):
+                f[name] = frames.column(name)
         _commit(tmp, self.master_path)
 
-    def _write_xdmf(self, xml: list[str]) -> None:
+    def _write_xdmf(self, append: bool) -> None:
+        """Rewrite the .xdmf (temp file, then atomic replace). ``append``: the on-disk file lists every frame
+        but the last; it is copied (in the kernel where possible, not through Python memory) without its
+        closing tags, and the last frame and the tags are added. Otherwise, or if the file does not end as
+        this writer writes it, it is generated from the frame table, one frame at a time."""
         tmp = self.xdmf_path.with_name(XDMF_NAME + _TMP_SUFFIX)
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(_XDMF_HEAD)
-            f.writelines(xml)
-            f.write(_XDMF_TAIL)
+        tail = _XDMF_TAIL.encode()
+        with open(tmp, "wb") as f:
+            prefix = self._xdmf_prefix_length(tail) if append and len(self._frames) else None
+            if prefix is not None:
+                with open(self.xdmf_path, "rb") as src:
+                    _copy_bytes(src, f, prefix)
+                f.write(_frame_xml(self._frames[-1], self.dim).encode())
+            else:
+                f.write(_XDMF_HEAD.encode())
+                for fr in self._frames:
+                    f.write(_frame_xml(fr, self.dim).encode())
+            f.write(tail)
         _commit(tmp, self.xdmf_path)
+
+    def _xdmf_prefix_length(self, tail: bytes) -> int | None:
+        """Length of the on-disk .xdmf without its closing tags, if it ends with them, else None."""
+        try:
+            size = self.xdmf_path.stat().st_size
+            with open(self.xdmf_path, "rb") as f:
+                f.seek(max(0, size - len(tail)))
+                end = f.read()
+        except OSError:
+            return None
+        return size - len(tail) if end == tail and size >= len(_XDMF_HEAD) + len(tail) else None
 
     def _remove_unlisted_files(self) -> None:
         """Delete frame files the indexes do not list and leftover temp files of a crashed writer."""
         for name in (MASTER_NAME, XDMF_NAME):
             _unlink_quietly(self.run_dir / (name + _TMP_SUFFIX))
-        listed = {_frame_name(fr.index) for fr in self._frames}
+        listed = {_frame_name(index) for index in range(len(self._frames))}
         for entry in os.scandir(self.frames_dir):
             name = entry.name
             if (_FRAME_FILE_RE.match(name) and name not in listed) or _FRAME_TMP_RE.match(name):

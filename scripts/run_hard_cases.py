@@ -1,0 +1,712 @@
+#!/usr/bin/env python
+"""The hard-case suite (GitHub issue 5): cases that stress Contact Dynamics, each with its checks.
+
+    python scripts/run_hard_cases.py                 # full sizes: configs/hard/*.toml as written
+    python scripts/run_hard_cases.py --quick         # reduced sizes (tests/test_hard_cases.py runs these)
+    python scripts/run_hard_cases.py --only elastic_gas --only tiny_cell
+    python scripts/run_hard_cases.py --prepare       # only write the state file mass_ratio_1000.toml reads
+    python scripts/run_hard_cases.py --list          # the cases and what each checks
+
+Each case runs its configs/hard/<name>.toml (with ``--set`` overrides for the reduced size and for the
+variants) into <out>/<size>/<case>[/<variant>] (default out: runs/hard), watches every step (a probe
+around cdsim.step.Stepper.step records overlap, energy, iterations, collisions, speeds) and evaluates its
+checks. Output: a Markdown table on stdout (the one in docs/hard-cases.md) and <out>/<size>/hard_cases.json.
+
+A check is an invariant or a bound with the figure measured. A check marked ``known`` documents a
+solver-level limitation (docs/hard-cases.md, reported to the solver's owner): it is expected to FAIL, and
+the table says "known limitation"; if it passes, the table says so loudly (the limitation is gone: update
+the docs). Exit status 0 if every other check passes and every known one still fails, 1 otherwise.
+
+Timings on 2 shared cores: --quick about 4 minutes, full about 1.5 hours (docs/hard-cases.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+HARD = ROOT / "configs" / "hard"
+if str(ROOT) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(ROOT))
+
+
+# --------------------------------------------------------------------------- checks
+@dataclass
+class Check:
+    """One checked figure: ``measured`` against ``bound``; ``ok`` says whether it holds. ``known``: the reason
+    why it is expected to fail (a reported solver limitation), empty for an ordinary check."""
+
+    case: str
+    what: str
+    measured: float | int | str
+    bound: str
+    ok: bool
+    known: str = ""
+
+    @property
+    def as_expected(self) -> bool:
+        return self.ok != bool(self.known)
+
+    @property
+    def verdict(self) -> str:
+        if self.known:
+            return "known limitation" if not self.ok else "**passes: known limitation gone?**"
+        return "pass" if self.ok else "**FAIL**"
+
+    def row(self) -> str:
+        m = self.measured
+        if isinstance(m, float):
+            m = f"{m:.3g}"
+        return f"| {self.case} | {self.what} | {m} | {self.bound} | {self.verdict} |"
+
+
+def check(case, what, measured, bound_text, ok, known: str = "") -> Check:
+    if isinstance(measured, (np.floating, np.integer, np.bool_)):
+        measured = measured.item()
+    return Check(case, what, measured, bound_text, bool(ok), known)
+
+
+def figure(case, what, measured) -> Check:
+    """A measured figure without a bound (always 'pass')."""
+    return check(case, what, measured, "-", True)
+
+
+# --------------------------------------------------------------------------- watching every step
+_PROBE_FIELDS = ("step", "stage", "max_overlap", "kinetic_energy", "cell_kinetic_energy", "iterations",
+                 "converged", "n_active", "n_contacts", "n_impacting", "n_sliding", "p", "vmax", "phi",
+                 "ke_stage0", "work", "dissipation", "residual", "rate_limited")
+
+
+class Probe:
+    """Per-step records of a run (one row per step), filled by the Stepper wrapper of ``probing``."""
+
+    def __init__(self):
+        self.rows: list[tuple] = []
+        self.data: dict[str, np.ndarray] = {}
+
+    def record(self, stepper, st, rep) -> None:
+        from cdsim.cell import stress_invariants
+
+        e = st.energy_stage
+        self.rows.append((
+            st.step, st.stage, rep.max_overlap, rep.kinetic_energy, rep.cell_kinetic_energy, rep.iterations,
+            rep.converged, rep.n_active, rep.n_contacts, rep.n_impacting, rep.n_sliding,
+            stress_invariants(rep.sigma)[0], float(np.abs(st.v).max()), stepper.packing_fraction(st),
+            st.ke_stage0, e.work_stress + e.work_strain,
+            e.dissipation_friction + e.dissipation_inelastic + e.dissipation_cell, rep.residual, rep.rate_limited))
+
+    def finish(self) -> Probe:
+        arr = np.array(self.rows, dtype=float).reshape(-1, len(_PROBE_FIELDS))
+        self.data = {k: arr[:, i] for i, k in enumerate(_PROBE_FIELDS)}
+        return self
+
+    def __getitem__(self, k: str) -> np.ndarray:
+        return self.data[k]
+
+    def stage(self, k: int) -> dict[str, np.ndarray]:
+        sel = self.data["stage"] == k
+        return {name: v[sel] for name, v in self.data.items()}
+
+
+@contextlib.contextmanager
+def probing():
+    """Every Stepper that cdsim.run creates inside this block records each step into the yielded Probe."""
+    import cdsim.run as run_mod
+
+    probe = Probe()
+    base = run_mod.Stepper
+
+    class _ProbedStepper(base):
+        def step(self, st):
+            rep = super().step(st)
+            probe.record(self, st, rep)
+            return rep
+
+    run_mod.Stepper = _ProbedStepper
+    try:
+        yield probe
+    finally:
+        run_mod.Stepper = base
+        probe.finish()
+
+
+@dataclass
+class Outcome:
+    """A finished run of a hard case."""
+
+    name: str
+    out: Path
+    exit_code: int
+    message: str
+    summary: dict
+    probe: Probe
+    case: object
+    wall_s: float
+    overrides: list = field(default_factory=list)
+
+    @property
+    def radius(self) -> np.ndarray:
+        from cdsim.io.checkpoint import load_state
+
+        if not hasattr(self, "_radius"):
+            self._radius = load_state(self.out / "checkpoint.h5")[0].radius
+        return self._radius
+
+    @property
+    def mean_diameter(self) -> float:
+        return 2.0 * float(np.mean(self.radius))
+
+    def log(self):
+        import pandas as pd
+
+        return pd.read_csv(self.out / "log.csv")
+
+    def snapshots(self) -> list[dict]:
+        from cdsim.io.snapshots import read_snapshots
+
+        return read_snapshots(self.out)
+
+    def end_reason(self, k: int) -> str:
+        stages = self.summary.get("stages", [])
+        return stages[k]["end_reason"] if k < len(stages) else "(not run)"
+
+
+#: --recheck: evaluate the checks on the run folders of an earlier run (their probe.npz) instead of running
+RECHECK = False
+PROBE_FILE = "probe.npz"
+
+
+def run_hard(name: str, overrides: list[str], out: Path, toml: str | None = None) -> Outcome:
+    """Run configs/hard/<toml or name>.toml with overrides into ``out`` (replaced), probing every step; the
+    per-step records go to ``out/probe.npz``. With RECHECK, read that run back instead."""
+    from cdsim.config import load_case
+    from cdsim.run import run_case
+
+    path = HARD / f"{toml or name}.toml"
+    case = load_case(path, overrides)
+    if RECHECK:
+        probe = Probe()
+        with np.load(out / PROBE_FILE) as z:
+            probe.data = {k: z[k] for k in _PROBE_FIELDS}
+        meta = json.loads((out / "summary.json").read_text())
+        return Outcome(name, out, int(meta["exit_code"]), meta["message"], meta, probe, case,
+                       float(json.loads((out / "probe_wall.json").read_text())["wall_s"]), overrides)
+    t0 = time.perf_counter()
+    with probing() as probe:
+        res = run_case(case, out, overwrite=True, case_source=str(path), base_dir=path.parent,
+                       overrides=overrides)
+    if res.exit_code in (130, 143):  # the run caught SIGINT / SIGTERM: stop the whole suite
+        raise KeyboardInterrupt(f"{name}: {res.message}")
+    wall_s = time.perf_counter() - t0
+    np.savez_compressed(out / PROBE_FILE, **probe.data)
+    (out / "probe_wall.json").write_text(json.dumps({"wall_s": wall_s}))
+    return Outcome(name, out, res.exit_code, res.message, res.summary, probe, case, wall_s, overrides)
+
+
+# --------------------------------------------------------------------------- shared measurements
+def energy_closure(o: Outcome, stage: int) -> tuple[float, float]:
+    """(closure error, unlogged work) of a stage's energy balance, step by step.
+
+    Per step, the gap change d[(W - D) - (KE + cell KE)] must vanish (W the logged work, D the logged
+    dissipation). Closure error: |sum of the gap changes over the steps where cell.max_strain_rate did not
+    bind| / (|W| + D). Unlogged work: the sum over the rate-limited steps / (|W| + D): the work done
+    against the rate bound, which no logged term holds (docs/hard-cases.md, finding 1)."""
+    s = o.probe.stage(stage)
+    if not len(s["step"]):
+        return float("nan"), float("nan")
+    ke = s["kinetic_energy"] + s["cell_kinetic_energy"]
+    gap = (s["work"] - s["dissipation"]) - (ke - s["ke_stage0"])
+    dgap = np.diff(gap, prepend=0.0)
+    rl = s["rate_limited"] > 0
+    scale = abs(s["work"][-1]) + abs(s["dissipation"][-1])
+    if scale <= 0:
+        return float(abs(dgap[~rl].sum())), float(abs(dgap[rl].sum()))
+    return float(abs(dgap[~rl].sum()) / scale), float(abs(dgap[rl].sum()) / scale)
+
+
+def energy_checks(o: Outcome, stage: int, label: str, known_unlogged: bool = False) -> list[Check]:
+    closure, unlogged = energy_closure(o, stage)
+    out = [check(o.name, f"energy balance, steps without rate limit ({label})", closure, "< 5e-3", closure < 5e-3)]
+    if known_unlogged:
+        out.append(check(o.name, f"work not in any logged term, rate-limited steps ({label})", unlogged,
+                         "< 1e-3 of |W| + D", unlogged < 1e-3,
+                         known="the work done against cell.max_strain_rate is not logged (finding 1)"))
+    return out
+
+
+def coulomb_violation(o: Outcome, mu: float) -> float:
+    """max over snapshots and contacts of (|f_t| - mu f_n) / mean f_n (<= 0 when Coulomb holds)."""
+    worst = -math.inf
+    for fr in o.snapshots():
+        fn, ft = fr["normal_force"], fr["tangential_force"]
+        if len(fn):
+            worst = max(worst, float(np.max(np.abs(ft) - mu * fn) / np.mean(fn)))
+    return worst
+
+
+def steady_mean(x, frac: float = 0.5) -> float:
+    x = np.asarray(x, float)
+    return float(np.mean(x[int(len(x) * (1 - frac)):]))
+
+
+def quarters(x) -> tuple[float, float]:
+    """max of the first and of the last quarter of a series."""
+    x = np.asarray(x, float)
+    q = max(1, len(x) // 4)
+    return float(x[:q].max()), float(x[-q:].max())
+
+
+def exit_check(o: Outcome, expected: int = 0) -> Check:
+    return check(o.name, "exit code", o.exit_code, f"= {expected}", o.exit_code == expected)
+
+
+def end_check(o: Outcome, k: int, expected: str, known: str = "") -> Check:
+    return check(o.name, f"stage {k} ends by", o.end_reason(k), expected, o.end_reason(k) == expected, known)
+
+
+def overlap_check(o: Outcome, series, bound: float, label: str, unit: str = "<d>", d: float | None = None) -> Check:
+    d = d or o.mean_diameter
+    v = float(np.max(series) / d) if len(series) else 0.0
+    return check(o.name, f"max overlap / {unit} ({label})", v, f"< {bound:g}", v < bound)
+
+
+def growth_check(o: Outcome, series, label: str, d: float | None = None) -> Check:
+    d = d or o.mean_diameter
+    first, last = quarters(np.asarray(series) / d)
+    return check(o.name, f"max overlap / <d>, last vs first quarter ({label})", f"{last:.3g} vs {first:.3g}",
+                 "last <= 2 x first + 2e-4 (no growth)", last <= 2 * first + 2e-4)
+
+
+def wall(o: Outcome) -> Check:
+    return figure(o.name, "steps / wall time [s]", f"{len(o.probe['step'])} / {o.wall_s:.0f}")
+
+
+# --------------------------------------------------------------------------- the cases
+CASES: dict[str, dict] = {}
+
+
+def hard_case(name: str, checks: str):
+    def deco(fn):
+        CASES[name] = {"fn": fn, "checks": checks}
+        return fn
+    return deco
+
+
+def _size(size: str, quick, full):
+    return quick if size == "quick" else full
+
+
+@hard_case("polydisperse_ratio10", "size ratio 10: equilibrium, p = target, overlaps / small diameter, rattlers")
+def case_polydisperse(size: str, root: Path) -> list[Check]:
+    o = run_hard("polydisperse_ratio10", _size(size, ["particles.count=160"], []), root / "polydisperse_ratio10")
+    r = o.radius
+    d_small = 2.0 * float(r.min())
+    s = o.probe.stage(0)
+    fr = o.snapshots()[-1]
+    small = np.flatnonzero(fr["radius"] < 0.5 * r.max())
+    z = np.bincount(np.concatenate([fr["particle_i"], fr["particle_j"]]).astype(int), minlength=len(fr["radius"]))
+    rattlers = float(np.mean(z[small] < 2)) if len(small) else float("nan")
+    large = np.flatnonzero(fr["radius"] >= 0.5 * r.max())
+    p = o.case.stages[0].control["xx"].stress
+    return [
+        exit_check(o),
+        end_check(o, 0, "equilibrium"),
+        check(o.name, "final p / target", s["p"][-1] / p, "within 1 % of 1", abs(s["p"][-1] / p - 1) < 0.01),
+        overlap_check(o, s["max_overlap"], 1e-2, "whole run", "small diameter", d_small),
+        figure(o.name, "max overlap / small diameter, last quarter (at rest)",
+               float(quarters(s["max_overlap"] / d_small)[1])),
+        check(o.name, "small grains with < 2 contacts (rattlers in the pores)", rattlers, "> 0.5", rattlers > 0.5),
+        figure(o.name, "coordination of the large grains", float(z[large].mean()) if len(large) else float("nan")),
+        figure(o.name, "final packing fraction", float(s["phi"][-1])),
+        check(o.name, "steps at max_iterations (all in the jamming transient)", int((s["converged"] == 0).sum()),
+              "< 5 % of steps", (s["converged"] == 0).mean() < 0.05),
+        *energy_checks(o, 0, "compression", known_unlogged=True),
+        wall(o),
+    ]
+
+
+def prepare_mass_ratio_state(path: Path, count: int = 250, ratio: float = 1000.0, seed: int = 5) -> Path:
+    """A generated gas (radii 0.8-1.2 mm, packing fraction 0.6, density 2600) whose random half has its
+    masses and inertias divided by ``ratio``, saved as a cdsim state (``particles.from``)."""
+    from cdsim.config import case_from_dict
+    from cdsim.initial import initial_state
+    from cdsim.io.checkpoint import save_state
+
+    case = case_from_dict({
+        "simulation": {"seed": seed, "dt": 1e-4},
+        "particles": {"count": count, "density": 2600.0,
+                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
+        "cell": {"packing_fraction": 0.6},
+        "stages": [{"until": {"steps": 1}, "control": {c: {"strain_rate": 0.0} for c in ("xx", "yy", "xy")}}],
+    })
+    st = initial_state(case)
+    light = np.random.default_rng([seed, 7]).permutation(count)[: count // 2]
+    st.mass[light] /= ratio
+    st.inertia[light] /= ratio
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_state(st, path)
+    return path
+
+
+MASS_RATIO_REST = ("solver limitation (finding 2): the impulse-based stopping rule leaves light grains with "
+                   "velocity errors ~ tol <P> / m_light; the packing creeps and keeps a noise speed")
+
+
+@hard_case("mass_ratio_1000", "mass ratio 1:1000: overlaps, p = target, energy; known: does not come to rest")
+def case_mass_ratio(size: str, root: Path) -> list[Check]:
+    from cdsim.io.checkpoint import load_state
+
+    count = _size(size, 40, 250)
+    state = prepare_mass_ratio_state(root / "states" / f"mass_ratio_1000_{count}.h5", count)
+    ov = [f"particles.from={json.dumps(str(state))}"] + _size(
+        size, ["stages.0.until.max_time=0.2", "stages.1.until.strain_xy=0.05"], [])
+    o = run_hard("mass_ratio_1000", ov, root / "mass_ratio_1000")
+    d = o.mean_diameter
+    c, sh = o.probe.stage(0), o.probe.stage(1)
+    m = load_state(state)[0].mass
+    both = np.concatenate([c["max_overlap"], sh["max_overlap"]])
+    conv = np.concatenate([c["converged"], sh["converged"]])
+    p = o.case.stages[0].control["xx"].stress
+    ke_tol = o.case.stages[0].until.kinetic_tolerance * p * d ** 2
+    ke_tail = np.median(c["kinetic_energy"][int(0.75 * len(c["kinetic_energy"])):]) / count
+    return [
+        figure(o.name, "exit code (3: stage 0 hit its time limit)", o.exit_code),
+        check(o.name, "mass ratio heavy / light", float(m.max() / m.min()), ">= 1000 (random half light)",
+              m.max() / m.min() >= 999),
+        end_check(o, 0, "equilibrium", known=MASS_RATIO_REST),
+        figure(o.name, "KE per grain / equilibrium tolerance, last quarter of stage 0", float(ke_tail / ke_tol)),
+        overlap_check(o, both, 1e-1, "whole run: the first impacts of the gas, unconverged"),
+        overlap_check(o, both[100:], 2e-2, "after the first 100 steps"),
+        figure(o.name, "median of the per-step max overlap / <d>", float(np.median(both) / d)),
+        growth_check(o, c["max_overlap"][len(c["max_overlap"]) // 10:], "stage 0 after the first 10 %"),
+        check(o.name, "unconverged steps", int((conv == 0).sum()), "< 5 % of steps", (conv == 0).mean() < 0.05),
+        figure(o.name, "mean iterations (stage 0 / shear)", f"{c['iterations'].mean():.0f} / "
+                                                           f"{sh['iterations'].mean():.0f}"),
+        check(o.name, "mean p / target, last half of stage 0", steady_mean(c["p"]) / p, "within 2 % of 1",
+              abs(steady_mean(c["p"]) / p - 1) < 0.02),
+        check(o.name, "mean p / target (shear)", float(sh["p"].mean() / p), "within 10 % of 1",
+              abs(sh["p"].mean() / p - 1) < 0.1),
+        figure(o.name, "packing fraction: start / end of stage 0 (creep)", f"{c['phi'][len(c['phi']) // 10]:.4f} / "
+                                                                         f"{c['phi'][-1]:.4f}"),
+        *energy_checks(o, 0, "stage 0"),
+        *energy_checks(o, 1, "shear"),
+        wall(o),
+    ]
+
+
+@hard_case("shear_friction", "mu = 0, 1, 10 under shear: Coulomb at every contact, q/p, mu = 0 frictionless")
+def case_shear_friction(size: str, root: Path) -> list[Check]:
+    base = _size(size, ["particles.count=60", "stages.1.until.strain_xy=0.3", "output.snapshot_every=500"], [])
+    out, qp = [], {}
+    for mu in (0.0, 1.0, 10.0):
+        name = f"shear_friction mu={mu:g}"
+        o = run_hard(name, base + [f"contact.friction={mu}"], root / "shear_friction" / f"mu={mu:g}",
+                     toml="shear_friction")
+        sh = o.probe.stage(1)
+        log = o.log()
+        lsh = log[log.stage_index == 1]
+        qp[mu] = steady_mean((lsh.q / lsh.p).to_numpy())
+        viol = coulomb_violation(o, mu)
+        unconv = float((sh["converged"] == 0).mean())
+        out += [
+            exit_check(o),
+            check(name, "Coulomb: max (|f_t| - mu f_n) / <f_n>, every contact of every snapshot", viol,
+                  "<= 1e-9", viol <= 1e-9),
+            # mu = 10: up to 43 % of the steps stop at max_iterations (finding 3), which lets overlaps grow
+            overlap_check(o, sh["max_overlap"], 5e-2 if mu == 10.0 else 1e-2, "shear"),
+            figure(name, "steady q/p (2nd half of the shear)", qp[mu]),
+            figure(name, "mean iterations (shear)", float(sh["iterations"].mean())),
+            check(name, "shear steps at max_iterations", unconv, "< 0.2", unconv < 0.2,
+                  known=("Gauss-Seidel convergence degrades with mu (finding 3)" if mu == 10.0 else "")),
+            *energy_checks(o, 1, "shear"),
+        ]
+        if mu == 0.0:
+            out.append(check(name, "friction dissipation (whole run) [J/m]",
+                             float(o.summary["energy_run"]["dissipation_friction"]), "= 0 exactly",
+                             o.summary["energy_run"]["dissipation_friction"] == 0.0))
+        if mu == 10.0:
+            frac = float(sh["n_sliding"].sum() / max(1.0, sh["n_contacts"].sum()))
+            out.append(check(name, "sliding / force-bearing contacts (shear)", frac, "< 0.05", frac < 0.05))
+    out.append(check("shear_friction", "steady q/p: mu = 0 below mu = 1 and mu = 10",
+                     f"{qp[0.0]:.3f} < {qp[1.0]:.3f}, {qp[10.0]:.3f}", "-", qp[0.0] < min(qp[1.0], qp[10.0])))
+    return out
+
+
+@hard_case("elastic_gas", "e_n = 1 gas, fixed cell: kinetic energy over thousands of collisions, never created")
+def case_elastic_gas(size: str, root: Path) -> list[Check]:
+    from cdsim.io.checkpoint import load_state
+
+    out = []
+    variants = [("dt", [])] + _size(size, [], [("dt/4", ["simulation.dt=2.5e-5"])])
+    for label, extra in variants:
+        name = f"elastic_gas {label}"
+        o = run_hard(name, _size(size, ["particles.count=200", "stages.0.until.steps=4000"], []) + extra,
+                     root / "elastic_gas" / label.replace("/", "_"), toml="elastic_gas")
+        s = o.probe.stage(0)
+        st = load_state(o.out / "checkpoint.h5")[0]
+        ke0 = float(s["ke_stage0"][0])
+        ke = np.concatenate([[ke0], s["kinetic_energy"]])
+        gain = float(np.max(np.diff(ke)) / ke0)
+        loss = float(1.0 - ke[-1] / ke0)
+        n_coll = int(s["n_impacting"].sum())
+        lossy = int(np.sum(np.diff(ke) < -1e-9 * ke0))
+        v_rms = math.sqrt(2 * ke0 / st.mass.sum())
+        mom = float(np.abs((st.mass[:, None] * st.v).sum(0)).max() / (st.mass.sum() * v_rms))
+        dt = o.case.simulation.dt
+        out += [
+            exit_check(o),
+            check(name, "collisions (impacting contacts summed over the steps)", n_coll, ">= 1000", n_coll >= 1000),
+            figure(name, "v_rms dt / <d>", v_rms * dt / o.mean_diameter),
+            check(name, "largest kinetic energy gain in a step / KE(0)", gain,
+                  "< 1e-9 (never created, but solver tolerance)", gain < 1e-9),
+            figure(name, "kinetic energy lost over the run / KE(0)", loss),
+            check(name, "kinetic energy lost per collision / KE(0)", loss / max(n_coll, 1),
+                  f"< {2e-5 * dt / 1e-4:g} (bound proportional to dt)", loss / max(n_coll, 1) < 2e-5 * dt / 1e-4),
+            figure(name, "steps that lost energy (three-body events)", lossy),
+            check(name, "total momentum / (M v_rms)", mom, "< 1e-12", mom < 1e-12),
+            overlap_check(o, s["max_overlap"], 1e-6, "whole run"),
+            wall(o),
+        ]
+    return out
+
+
+@hard_case("dense_high_pressure", "p = 1 MPa, dt = 0.5 t_i: overlaps bounded (fraction of <d>) and not growing")
+def case_dense(size: str, root: Path) -> list[Check]:
+    o = run_hard("dense_high_pressure", _size(size, ["particles.count=100", "stages.1.until.strain_xy=0.3"], []),
+                 root / "dense_high_pressure")
+    sh = o.probe.stage(1)
+    p = o.case.stages[0].control["xx"].stress
+    t_i = o.mean_diameter * math.sqrt(o.case.particles.density / p)
+    unconv = float((o.probe["converged"] == 0).mean())
+    return [
+        exit_check(o),
+        figure(o.name, "dt / t_i (t_i = <d> sqrt(rho / p))", o.case.simulation.dt / t_i),
+        end_check(o, 0, "equilibrium"),
+        overlap_check(o, o.probe["max_overlap"], 5e-3, "whole run"),
+        figure(o.name, "max overlap / <d> (shear)", float(sh["max_overlap"].max() / o.mean_diameter)),
+        growth_check(o, sh["max_overlap"], "shear"),
+        check(o.name, "mean p / target (shear)", float(sh["p"].mean() / p), "within 10 % of 1",
+              abs(sh["p"].mean() / p - 1) < 0.1),
+        figure(o.name, "steps at max_iterations = 2000", unconv),
+        figure(o.name, "mean iterations (shear)", float(sh["iterations"].mean())),
+        *energy_checks(o, 1, "shear"),
+        wall(o),
+    ]
+
+
+@hard_case("dilute_to_jamming", "phi 0.05 -> jammed under stress control: no collapse, no undamped oscillation")
+def case_dilute(size: str, root: Path) -> list[Check]:
+    o = run_hard("dilute_to_jamming", _size(size, ["particles.count=150"], []), root / "dilute_to_jamming")
+    s = o.probe.stage(0)
+    p = s["p"] / o.case.stages[0].control["xx"].stress
+    tail = p[int(0.9 * len(p)):]
+    phi_end = float(s["phi"][-1])
+    return [
+        exit_check(o),
+        end_check(o, 0, "equilibrium"),
+        check(o.name, "final packing fraction", phi_end, "in [0.78, 0.86] (jammed)", 0.78 <= phi_end <= 0.86),
+        check(o.name, "largest packing fraction reached", float(s["phi"].max()), "<= final + 0.01 (no collapse)",
+              s["phi"].max() <= phi_end + 0.01),
+        overlap_check(o, s["max_overlap"], 1e-3, "whole run"),
+        check(o.name, "rms (p / target - 1), last 10 % of the steps", float(np.sqrt(np.mean((tail - 1) ** 2))),
+              "< 0.02 (settled)", np.sqrt(np.mean((tail - 1) ** 2)) < 0.02),
+        figure(o.name, "rate-limited steps (cell.max_strain_rate bound)", int(s["rate_limited"].sum())),
+        figure(o.name, "time to equilibrium [s]", float(o.summary["stages"][0]["time"])),
+        *energy_checks(o, 0, "compression", known_unlogged=True),
+        wall(o),
+    ]
+
+
+@hard_case("tiny_cell", "2-4 grains in the smallest allowed cells: sheared through remaps, and fixed")
+def case_tiny(size: str, root: Path) -> list[Check]:
+    from cdsim.config import load_case
+    from cdsim.initial import feasibility_problems
+
+    out = []
+    fixed_h = "cell.h=[[4.5000001e-3, 0.0], [0.0, 4.5000001e-3]]"
+    fixed = [fixed_h, "stages.0.control.xy={strain_rate=0.0}", "stages.0.until={steps=3000}"]
+    runs = [(f"n={n} shear", [f"particles.count={n}"] + _size(size, ["stages.0.until.strain_xy=1.5"], []))
+            for n in (2, 3, 4)]
+    runs += [(f"n={n} fixed 4.5 mm", [f"particles.count={n}"] + fixed) for n in (2, 4)]
+    for label, ov in runs:
+        name = f"tiny_cell {label}"
+        o = run_hard(name, ov, root / "tiny_cell" / label.replace(" ", "_"), toml="tiny_cell")
+        s = o.probe.stage(0)
+        target = o.case.stages[0].until.strain_xy
+        out += [
+            exit_check(o),
+            check(name, "collisions", int(s["n_impacting"].sum()), ">= 1", s["n_impacting"].sum() >= 1),
+            overlap_check(o, s["max_overlap"], 1e-3, "whole run"),
+            *energy_checks(o, 0, "stage"),
+        ]
+        if target is not None:
+            out.append(check(name, "remaps", int(o.summary["remaps"]), f"= {math.floor(target + 0.5)}",
+                             o.summary["remaps"] == math.floor(target + 0.5)))
+    for label, ov, key in [("fixed cell 4.5 mm - 2e-8", ["cell.h=[[4.5e-3, 0.0], [0.0, 4.5e-3]]", *fixed[1:]],
+                            "cell.h"),
+                           ("4.5 mm cell with the shear stage", [fixed_h], "cell.h")]:
+        probs = feasibility_problems(load_case(HARD / "tiny_cell.toml", ov), HARD)
+        text = "; ".join(f"{a}: {b}" for a, b in probs)
+        out.append(check("tiny_cell", f"refused by validation: {label}", text[:90] + ("..." if len(text) > 90 else ""),
+                         f"exit 2 naming {key}", any(a == key for a, _ in probs)))
+    o = run_hard("tiny_cell compress", ["stages.0.control.xx={stress=1e4}", "stages.0.control.yy={stress=1e4}",
+                                        "stages.0.until={time=1.0}"], root / "tiny_cell" / "compress", toml="tiny_cell")
+    out.append(check("tiny_cell", "stress-controlled compression of the tiny cell",
+                     f"exit {o.exit_code}: {o.message[:70]}...", "exit 1, message names the width",
+                     o.exit_code == 1 and "wide" in o.message))
+    return out
+
+
+@hard_case("shear_to_50", "simple shear to gamma = 50: remaps, |h_xy| <= h_xx/2, no drift of q/p and phi")
+def case_shear50(size: str, root: Path) -> list[Check]:
+    o = run_hard("shear_to_50", _size(size, ["particles.count=40", "stages.1.until.strain_xy=6.0"], []),
+                 root / "shear_to_50")
+    log = o.log()
+    sh = log[log.stage_index == 1]
+    target = float(o.case.stages[1].until.strain_xy)
+    gamma = float(o.summary["stages"][1]["strain"]["xy"]) if len(o.summary["stages"]) > 1 else float("nan")
+    q1, q3 = len(sh) // 4, 3 * len(sh) // 4  # 2nd vs 4th quarter: the start-up transient left out
+    qp = (sh.q / sh.p).to_numpy()
+    phi = sh.packing_fraction.to_numpy()
+    s = o.probe.stage(1)
+    tilt = float((sh.h_xy.abs() / sh.h_xx).max())
+    return [
+        exit_check(o),
+        check(o.name, "final stage strain_xy", gamma, f">= {target:g}, < {target:g} + 1e-2",
+              target <= gamma < target + 1e-2),
+        check(o.name, "remaps", int(o.summary["remaps"]), f"{target:g} +- 1", abs(o.summary["remaps"] - target) <= 1),
+        check(o.name, "max |h_xy| / h_xx (log rows)", tilt, "<= 0.5 + 1e-3", tilt <= 0.5 + 1e-3),
+        check(o.name, "mean q/p, 2nd vs 4th quarter of the shear",
+              f"{qp[q1:len(sh) // 2].mean():.3f} vs {qp[q3:].mean():.3f}", "differ < 0.05",
+              abs(qp[q1:len(sh) // 2].mean() - qp[q3:].mean()) < 0.05),
+        check(o.name, "mean packing fraction, 2nd vs 4th quarter",
+              f"{phi[q1:len(sh) // 2].mean():.4f} vs {phi[q3:].mean():.4f}", "differ < 0.01",
+              abs(phi[q1:len(sh) // 2].mean() - phi[q3:].mean()) < 0.01),
+        overlap_check(o, s["max_overlap"], 1e-2, "shear"),
+        growth_check(o, s["max_overlap"], "shear"),
+        *energy_checks(o, 1, "shear"),
+        wall(o),
+    ]
+
+
+@hard_case("no_contact", "steps without any contact: zero iterations, converged, no NaN, exact free flight")
+def case_no_contact(size: str, root: Path) -> list[Check]:
+    o = run_hard("no_contact", [], root / "no_contact")
+    log = o.log()
+    s0, s1 = o.probe.stage(0), o.probe.stage(1)
+    pr = o.probe
+    finite = bool(np.all(np.isfinite(log.select_dtypes("number").drop(columns=["q_over_p"]).to_numpy())))
+    ke_drift = float(np.abs(s0["kinetic_energy"] / s0["ke_stage0"][0] - 1).max())
+    # the stress is the kinetic part alone: p = KE_translational / V in 2D (no rotation without contacts)
+    vol = np.pi * (o.radius ** 2).sum() / s0["phi"]
+    p_kin = float(np.max(np.abs(s0["p"] - s0["kinetic_energy"] / vol) / s0["p"]))
+    return [
+        exit_check(o),
+        check(o.name, "active contacts (all steps)", int(pr["n_active"].sum()), "= 0", pr["n_active"].sum() == 0),
+        check(o.name, "iterations (all steps)", int(pr["iterations"].max()), "= 0", pr["iterations"].max() == 0),
+        check(o.name, "unconverged steps", int((pr["converged"] == 0).sum()), "= 0", (pr["converged"] == 0).sum() == 0),
+        check(o.name, "residual (all steps)", float(pr["residual"].max()), "= 0", pr["residual"].max() == 0),
+        check(o.name, "log values finite (q/p aside: 0/0 when p = 0)", finite, "True", finite),
+        check(o.name, "max |KE(t)/KE(0) - 1| (fixed cell)", ke_drift, "< 1e-12", ke_drift < 1e-12),
+        check(o.name, "max |p - KE / V| / p (stress = kinetic part, fixed cell)", p_kin, "< 1e-9", p_kin < 1e-9),
+        check(o.name, "stress-controlled stage: the cell expands (kinetic stress > target 0)",
+              float(o.summary["stages"][1]["strain"]["vol"]), "> 0", o.summary["stages"][1]["strain"]["vol"] > 0),
+        figure(o.name, "stress-controlled stage: mean p [Pa]", float(s1["p"].mean())),
+    ]
+
+
+@hard_case("max_iterations", "every step stops at max_iterations = 5: the run goes on, overlaps bounded")
+def case_max_iter(size: str, root: Path) -> list[Check]:
+    o = run_hard("max_iterations", _size(size, ["particles.count=150", "stages.0.until.time=0.5",
+                                                "stages.1.until.strain_xy=0.2"], []), root / "max_iterations")
+    log = o.log()
+    sh = o.probe.stage(1)
+    frac = float((o.probe["converged"] == 0).mean())
+    logged = int(log.unconverged_steps.sum())
+    p = o.case.stages[0].control["xx"].stress
+    return [
+        exit_check(o),
+        check(o.name, "steps at max_iterations", f"{frac:.3f} of {len(o.probe['step'])}", "> 0.5", frac > 0.5),
+        check(o.name, "unconverged steps in the log (sum of unconverged_steps)", logged,
+              f"= {int((o.probe['converged'] == 0).sum())} (every step watched)",
+              logged == int((o.probe["converged"] == 0).sum())),
+        overlap_check(o, o.probe["max_overlap"], 5e-2, "whole run"),
+        figure(o.name, "max overlap / <d> (shear)", float(sh["max_overlap"].max() / o.mean_diameter)),
+        check(o.name, "mean p / target (shear)", float(sh["p"].mean() / p), "within 20 % of 1",
+              abs(sh["p"].mean() / p - 1) < 0.2),
+        figure(o.name, "packing fraction, start / end of the shear", f"{sh['phi'][0]:.4f} / {sh['phi'][-1]:.4f}"),
+        figure(o.name, "mean residual (shear)", float(sh["residual"].mean())),
+        *energy_checks(o, 1, "shear"),
+    ]
+
+
+# --------------------------------------------------------------------------- driver
+def run_cases(size: str, names: list[str] | None = None, root: Path | None = None, echo=print) -> list[Check]:
+    root = Path(root or ROOT / "runs" / "hard") / size
+    root.mkdir(parents=True, exist_ok=True)
+    checks: list[Check] = []
+    for name in names or list(CASES):
+        t0 = time.perf_counter()
+        try:
+            got = CASES[name]["fn"](size, root)
+        except KeyboardInterrupt:
+            raise
+        except Exception as e:  # noqa: BLE001 - one broken case must not hide the others' figures
+            import traceback
+
+            traceback.print_exc()
+            got = [check(name, "the case ran to its checks", f"{e.__class__.__name__}: {e}"[:120], "no error", False)]
+        checks += got
+        bad = [c for c in got if not c.as_expected]
+        echo(f"# {name}: {len(got) - len(bad)}/{len(got)} checks as expected ({time.perf_counter() - t0:.0f} s)")
+        for c in bad:
+            echo(f"#   unexpected: {c.row()}")
+        (root / "hard_cases.json").write_text(json.dumps([asdict(c) for c in checks], indent=1, default=str))
+    return checks
+
+
+def table(checks: list[Check]) -> str:
+    lines = ["| case | what is checked | measured | bound | verdict |", "|---|---|---|---|---|"]
+    return "\n".join(lines + [c.row() for c in checks])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="reduced sizes (the CI versions)")
+    ap.add_argument("--only", action="append", choices=sorted(CASES), help="run only this case (repeatable)")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "hard", help="output root (default runs/hard)")
+    ap.add_argument("--prepare", action="store_true", help="only write runs/hard/states/mass_ratio_1000.h5")
+    ap.add_argument("--list", action="store_true", help="list the cases and exit")
+    ap.add_argument("--recheck", action="store_true",
+                    help="evaluate the checks on the run folders of an earlier run (probe.npz), run nothing")
+    a = ap.parse_args(argv)
+    global RECHECK
+    RECHECK = a.recheck
+    if a.list:
+        for k, v in CASES.items():
+            print(f"{k:<22} {v['checks']}")
+        return 0
+    if a.prepare:
+        print(f"wrote {prepare_mass_ratio_state(a.out / 'states' / 'mass_ratio_1000.h5')}")
+        return 0
+    size = "quick" if a.quick else "full"
+    try:
+        checks = run_cases(size, a.only, a.out, echo=lambda m: print(m, file=sys.stderr, flush=True))
+    except KeyboardInterrupt as e:
+        print(f"interrupted: {e}", file=sys.stderr)
+        return 130
+    print(table(checks))
+    return 0 if all(c.as_expected for c in checks) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

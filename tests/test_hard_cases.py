@@ -1,0 +1,62 @@
+"""The hard-case suite at reduced size (GitHub issue 5; the full sizes: ``python scripts/run_hard_cases.py``).
+
+Each case of scripts/run_hard_cases.py runs its configs/hard/<case>.toml with the ``--quick`` overrides and
+evaluates its checks (invariants and bounds, listed with the measured figures in docs/hard-cases.md); the
+test fails with the table of the failed checks.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from cdsim.config import load_case
+from cdsim.initial import feasibility_problems
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("run_hard_cases", ROOT / "scripts" / "run_hard_cases.py")
+H = sys.modules.setdefault("run_hard_cases", importlib.util.module_from_spec(_spec))
+_spec.loader.exec_module(H)
+
+#: cases that cannot run to their checks at all (none: limitations are marked check by check, ``known``)
+XFAIL: dict[str, str] = {}
+
+
+def test_every_hard_case_file_is_valid(tmp_path):
+    files = sorted((ROOT / "configs" / "hard").glob("*.toml"))
+    assert {f.stem for f in files} == set(H.CASES)
+    for f in files:
+        overrides = []
+        if f.stem == "mass_ratio_1000":  # its state file is written by --prepare
+            state = H.prepare_mass_ratio_state(tmp_path / "mr.h5", count=40)
+            overrides = [f'particles.from="{state}"']
+        assert feasibility_problems(load_case(f, overrides), f.parent) == [], f
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=XFAIL[n]))
+                                  if n in XFAIL else n for n in H.CASES])
+def test_hard_case_quick(name, tmp_path):
+    checks = H.run_cases("quick", [name], tmp_path, echo=lambda m: None)
+    # every ordinary check passes; every check that documents a known solver limitation still fails (like
+    # xfail(strict=True), check by check: when the limitation is fixed, update docs/hard-cases.md)
+    unexpected = [c for c in checks if not c.as_expected]
+    assert checks and not unexpected, "\n" + H.table(unexpected)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "solver limitation (docs/hard-cases.md, 'mass ratio'): with a random half of the grains 1000x lighter the "
+    "stress-controlled packing keeps a noise speed ~1 % of sqrt(p/rho) (about tol <P> / m_light: the stopping "
+    "rule bounds impulse changes, not the velocity errors of light grains) and creeps; its kinetic energy stays "
+    "~100x above the equilibrium tolerance, so until.equilibrium is never met at solver.tolerance = 1e-4"))
+def test_mass_ratio_1000_comes_to_rest(tmp_path):
+    from cdsim.config import load_case as load
+    from cdsim.run import run_case
+
+    state = H.prepare_mass_ratio_state(tmp_path / "mr.h5", count=40)
+    case = load(ROOT / "configs" / "hard" / "mass_ratio_1000.toml",
+                [f'particles.from="{state}"', "stages.0.until.max_time=0.15", "stages.0.until.on_limit=\"stop\""])
+    res = run_case(case, tmp_path / "r")
+    assert res.summary["stages"][0]["end_reason"] == "equilibrium"
