@@ -244,8 +244,12 @@ class Stepper:
             work_strain=ctl.strain_work(hdot, M_int, hinv, dt),
             dissipation_friction=d_fric,
             dissipation_inelastic=d_total - d_fric,
-            dissipation_cell=(0.5 * ctl.mass * sum((hdot[k, l] - hdot0[k, l]) ** 2 for k, l in ctl.stress_comps)
-                              if cell_on else 0.0),
+            # implicit Euler of the cell, 1/2 m_h |hdot - hdot0|^2, plus the work of the rate bound: the clip
+            # removes the impulse m_h (hdot_raw - hdot) from the cell, a constraint force whose work over the
+            # step is -m_h (hdot_raw - hdot) : hdot (>= 0 removed, since the clip only shrinks |hdot|)
+            dissipation_cell=(ctl.mass * sum(0.5 * (hdot[k, l] - hdot0[k, l]) ** 2
+                                             + (hdot_raw[k, l] - hdot[k, l]) * hdot[k, l]
+                                             for k, l in ctl.stress_comps) if cell_on else 0.0),
         )
         # ---- co-moving frame, then positions
         drift = remove_drift(st.v, st.mass)

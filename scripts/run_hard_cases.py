@@ -214,12 +214,13 @@ def run_hard(name: str, overrides: list[str], out: Path, toml: str | None = None
 
 # --------------------------------------------------------------------------- shared measurements
 def energy_closure(o: Outcome, stage: int) -> tuple[float, float]:
-    """(closure error, unlogged work) of a stage's energy balance, step by step.
+    """(closure error without rate limit, closure error of the rate-limited steps) of a stage's energy balance,
+    step by step.
 
     Per step, the gap change d[(W - D) - (KE + cell KE)] must vanish (W the logged work, D the logged
-    dissipation). Closure error: |sum of the gap changes over the steps where cell.max_strain_rate did not
-    bind| / (|W| + D). Unlogged work: the sum over the rate-limited steps / (|W| + D): the work done
-    against the rate bound, which no logged term holds (docs/hard-cases.md, finding 1)."""
+    dissipation). Each error: |sum of the gap changes over the steps where cell.max_strain_rate did not
+    bind (did bind)| / (|W| + D). The rate-limited steps close since the work of the bound is part of
+    dissipation_cell (docs/hard-cases.md, finding 1, fixed)."""
     s = o.probe.stage(stage)
     if not len(s["step"]):
         return float("nan"), float("nan")
@@ -233,13 +234,12 @@ def energy_closure(o: Outcome, stage: int) -> tuple[float, float]:
     return float(abs(dgap[~rl].sum()) / scale), float(abs(dgap[rl].sum()) / scale)
 
 
-def energy_checks(o: Outcome, stage: int, label: str, known_unlogged: bool = False) -> list[Check]:
+def energy_checks(o: Outcome, stage: int, label: str, rate_limited_too: bool = False) -> list[Check]:
     closure, unlogged = energy_closure(o, stage)
     out = [check(o.name, f"energy balance, steps without rate limit ({label})", closure, "< 5e-3", closure < 5e-3)]
-    if known_unlogged:
-        out.append(check(o.name, f"work not in any logged term, rate-limited steps ({label})", unlogged,
-                         "< 1e-3 of |W| + D", unlogged < 1e-3,
-                         known="the work done against cell.max_strain_rate is not logged (finding 1)"))
+    if rate_limited_too:  # stages where the rate bound binds: the work of the bound is logged (dissipation_cell)
+        out.append(check(o.name, f"energy balance, rate-limited steps ({label})", unlogged,
+                         "< 1e-3 of |W| + D", unlogged < 1e-3))
     return out
 
 
@@ -329,7 +329,7 @@ def case_polydisperse(size: str, root: Path) -> list[Check]:
         figure(o.name, "final packing fraction", float(s["phi"][-1])),
         check(o.name, "steps at max_iterations (all in the jamming transient)", int((s["converged"] == 0).sum()),
               "< 5 % of steps", (s["converged"] == 0).mean() < 0.05),
-        *energy_checks(o, 0, "compression", known_unlogged=True),
+        *energy_checks(o, 0, "compression", rate_limited_too=True),
         wall(o),
     ]
 
@@ -521,7 +521,7 @@ def case_dilute(size: str, root: Path) -> list[Check]:
               "< 0.02 (settled)", np.sqrt(np.mean((tail - 1) ** 2)) < 0.02),
         figure(o.name, "rate-limited steps (cell.max_strain_rate bound)", int(s["rate_limited"].sum())),
         figure(o.name, "time to equilibrium [s]", float(o.summary["stages"][0]["time"])),
-        *energy_checks(o, 0, "compression", known_unlogged=True),
+        *energy_checks(o, 0, "compression", rate_limited_too=True),
         wall(o),
     ]
 
