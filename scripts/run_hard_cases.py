@@ -258,11 +258,11 @@ def steady_mean(x, frac: float = 0.5) -> float:
     return float(np.mean(x[int(len(x) * (1 - frac)):]))
 
 
-def quarters(x) -> tuple[float, float]:
-    """max of the first and of the last quarter of a series."""
+def quarters(x, stat=np.max) -> tuple[float, float]:
+    """``stat`` (default the max) of the first and of the last quarter of a series."""
     x = np.asarray(x, float)
     q = max(1, len(x) // 4)
-    return float(x[:q].max()), float(x[-q:].max())
+    return float(stat(x[:q])), float(stat(x[-q:]))
 
 
 def exit_check(o: Outcome, expected: int = 0) -> Check:
@@ -280,10 +280,15 @@ def overlap_check(o: Outcome, series, bound: float, label: str, unit: str = "<d>
 
 
 def growth_check(o: Outcome, series, label: str, d: float | None = None) -> Check:
+    """No growth of the overlaps: the mean of the per-step largest overlap, last quarter of the stage against
+    the first. (The first version compared the largest overlap of each quarter: an extreme-value statistic of
+    a stationary but spiky series, which failed by chance on dense_high_pressure at full size, 1.76e-3 vs
+    7.8e-4, while the quarter means were flat, 6.4e-7 vs 7.2e-7 m. The worst overlap stays bounded by the
+    overlap checks.)"""
     d = d or o.mean_diameter
-    first, last = quarters(np.asarray(series) / d)
-    return check(o.name, f"max overlap / <d>, last vs first quarter ({label})", f"{last:.3g} vs {first:.3g}",
-                 "last <= 2 x first + 2e-4 (no growth)", last <= 2 * first + 2e-4)
+    first, last = quarters(np.asarray(series) / d, np.mean)
+    return check(o.name, f"mean per-step max overlap / <d>, last vs first quarter ({label})",
+                 f"{last:.3g} vs {first:.3g}", "last <= 1.5 x first + 1e-5 (no growth)", last <= 1.5 * first + 1e-5)
 
 
 def wall(o: Outcome) -> Check:
@@ -579,11 +584,19 @@ def case_shear50(size: str, root: Path) -> list[Check]:
     phi = sh.packing_fraction.to_numpy()
     s = o.probe.stage(1)
     tilt = float((sh.h_xy.abs() / sh.h_xx).max())
+    # the tilt without remaps is tau0 + gamma h0_yy / h0_xx (h = F h0, F_xx = 1, F_xy = gamma; h0 the cell at
+    # the start of the shear, the last row of the compression), and a remap happens each time it passes
+    # k + 1/2; h0_yy / h0_xx is not 1 after a stress-controlled compression (52 remaps for gamma = 50 here)
+    h0 = log[log.stage_index == 0].iloc[-1]
+    tau0 = float(h0.h_xy / h0.h_xx)
+    end = tau0 + gamma * float(h0.h_yy / h0.h_xx)
+    expected_remaps = math.floor(end + 0.5) - math.floor(tau0 + 0.5) if math.isfinite(end) else -1
     return [
         exit_check(o),
         check(o.name, "final stage strain_xy", gamma, f">= {target:g}, < {target:g} + 1e-2",
               target <= gamma < target + 1e-2),
-        check(o.name, "remaps", int(o.summary["remaps"]), f"{target:g} +- 1", abs(o.summary["remaps"] - target) <= 1),
+        check(o.name, "remaps", int(o.summary["remaps"]), f"= {expected_remaps}",
+              o.summary["remaps"] == expected_remaps),
         check(o.name, "max |h_xy| / h_xx (log rows)", tilt, "<= 0.5 + 1e-3", tilt <= 0.5 + 1e-3),
         check(o.name, "mean q/p, 2nd vs 4th quarter of the shear",
               f"{qp[q1:len(sh) // 2].mean():.3f} vs {qp[q3:].mean():.3f}", "differ < 0.05",
@@ -639,8 +652,12 @@ def case_max_iter(size: str, root: Path) -> list[Check]:
         check(o.name, "unconverged steps in the log (sum of unconverged_steps)", logged,
               f"= {int((o.probe['converged'] == 0).sum())} (every step watched)",
               logged == int((o.probe["converged"] == 0).sum())),
-        overlap_check(o, o.probe["max_overlap"], 5e-2, "whole run"),
-        figure(o.name, "max overlap / <d> (shear)", float(sh["max_overlap"].max() / o.mean_diameter)),
+        # with 5 sweeps per step the impact of the collapsing gas is resolved only 5 contacts deep: the
+        # compression transient overlaps most (1 % of <d> at the quick size, 6.2 % at the full size, where the
+        # first bound, 5 %, was set from the quick size alone). Bounds: half the divergence guard's (0.5 r_min,
+        # 0.2 <d> here) over the whole run, and 2 % once the packing is formed (the shear)
+        overlap_check(o, o.probe["max_overlap"], 0.1, "whole run"),
+        overlap_check(o, sh["max_overlap"], 2e-2, "shear"),
         check(o.name, "mean p / target (shear)", float(sh["p"].mean() / p), "within 20 % of 1",
               abs(sh["p"].mean() / p - 1) < 0.2),
         figure(o.name, "packing fraction, start / end of the shear", f"{sh['phi'][0]:.4f} / {sh['phi'][-1]:.4f}"),
