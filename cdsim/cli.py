@@ -252,6 +252,25 @@ def bench_accuracy(quick: bool = typer.Option(False, "--quick", help="CI sizes (
     raise typer.Exit(1 if any(c.passed is False for c in checks) else 0)
 
 
+@bench_app.command("speed")
+def bench_speed(quick: bool = typer.Option(False, "--quick", help="N = 10^3 and 10^4 only, fewer steps (minutes)"),
+                out: Path | None = typer.Option(None, "--out", help="report folder"),
+                sizes: list[int] | None = typer.Option(None, "--sizes", help="grain counts (repeatable)"),
+                skip_jit: bool = typer.Option(False, "--skip-jit", help="do not measure the JIT compile times")):
+    """Speed on dense sheared packings: contact updates/s, detection, s/step and s/unit strain, iterations,
+    memory, JIT, warm start, variants and threads (docs/performance.md).
+
+    Writes speed.md / speed.csv / accelerators.csv / speed.json in the report folder."""
+    from cdsim.bench_speed import main as speed_main
+
+    bad = [n for n in (sizes or []) if n < 100]
+    if bad:
+        _fail_input([("--sizes", f"{b}: at least 100 grains") for b in bad])
+    folder = out or Path("runs/bench_speed_quick" if quick else "runs/bench_speed")
+    speed_main(quick=quick, out=folder, sizes=sizes or None, skip_jit=skip_jit, log=typer.echo)
+    typer.echo((Path(folder) / "speed.md").read_text(encoding="utf-8"))
+
+
 def main():
     try:
         app()

@@ -232,6 +232,10 @@ class Solver(_Model):
         description="quad: rms impulse change / mean normal impulse; max: largest change / mean normal impulse",
     )
     relaxation: Annotated[float, Field(gt=0, lt=2)] = Field(1.0, description="over-relaxation factor")
+    threads: Annotated[int, Field(ge=1)] = Field(
+        1, description="threads for detection and for the block-parallel sweep (exact Gauss-Seidel over strips "
+                       "of grains; used when no cell component is stress-controlled); 1 = serial"
+    )
     overlap_tolerance: Literal["auto"] | NonNegFloat = Field(
         "auto", description="overlap allowance, fraction of the mean diameter: deeper overlaps are pulled back; "
                             "auto = max(1e-4, tolerance)"

@@ -92,8 +92,9 @@ class Stepper:
         self.max_it = int(sv.max_iterations)
         self.use_max = sv.criterion == "max"
         self.relax = float(sv.relaxation)
-        # solver variants (issue 6, docs/performance.md): contact order and threads; the defaults are the
-        # serial forward sweep of the Verlet order
+        # solver variants (issue 6, docs/performance.md): threads (solver.threads) and the contact order
+        # ("symmetric": not a case key, for benchmarks only: never faster, and not robust on the hard cases
+        # with the default stopping rule); the defaults are the serial forward sweep of the Verlet order
         self.order = str(getattr(sv, "order", "forward"))
         self.threads = int(getattr(sv, "threads", 1))
         if self.threads > 1:
