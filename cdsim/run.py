@@ -735,12 +735,28 @@ def run_case(case: Case, out_dir: str | os.PathLike, *, overwrite: bool = False,
         raise
 
 
+def comparable_case(c: Case, base_dir: Path | None) -> dict:
+    """``c`` as the resolved dict that decides "is this the run of the same case?": output.directory aside
+    (the folder is where the run is), particles.from made absolute the way the run wrote it into its
+    case.toml (relative to ``base_dir``, the case file's folder). Used by ``run --resume`` and by sweeps."""
+    from cdsim.config import resolved_dict
+
+    d = resolved_dict(c)
+    d.get("output", {}).pop("directory", None)
+    if c.particles.from_ is not None:
+        from cdsim.initial import resolve_from_path
+
+        src = Path(c.particles.from_)
+        d["particles"]["from"] = str((src if src.is_absolute() else resolve_from_path(c, base_dir)).resolve())
+    return d
+
+
 def run_or_resume(case: Case, out_dir: str | os.PathLike, *, case_source: str = "", base_dir: Path | None = None,
                   progress: bool = False, overrides: list[str] | None = None) -> RunResult:
     """``cdsim run --resume``: continue the run in ``out_dir`` if it holds an unfinished run of this very case
     (same resolved case; RunInputError if it holds another one), report a finished one as it is, else start
     the run. Safe to repeat in a batch script until it exits with something other than 130/143."""
-    from cdsim.config import CaseError, load_case, resolved_dict
+    from cdsim.config import CaseError, load_case
     from cdsim.io.checkpoint import NotAStateError, load_state
 
     out = Path(out_dir)
@@ -752,17 +768,7 @@ def run_or_resume(case: Case, out_dir: str | os.PathLike, *, case_source: str = 
     except CaseError as e:
         raise RunInputError(f"{out / 'case.toml'}: {e}") from None
 
-    def comparable(c: Case) -> dict:
-        d = resolved_dict(c)
-        d.get("output", {}).pop("directory", None)
-        if c.particles.from_ is not None:
-            from cdsim.initial import resolve_from_path
-
-            src = Path(c.particles.from_)
-            d["particles"]["from"] = str((src if src.is_absolute() else resolve_from_path(c, base_dir)).resolve())
-        return d
-
-    if comparable(theirs) != comparable(case):
+    if comparable_case(theirs, out) != comparable_case(case, base_dir):
         raise RunInputError(f"{out} holds a run of a different case (see {out / 'case.toml'}): choose another "
                             "folder with -o, or pass --overwrite to replace it")
     if not (out / "checkpoint.h5").exists():  # killed before its first checkpoint: start it again

@@ -472,18 +472,17 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
-def _same_case(run_dir: Path, data: dict) -> bool:
-    """The run folder's case.toml is the resolved case of ``data`` (output.directory aside)."""
-    from cdsim.config import case_from_dict, resolved_dict
+def _same_case(run_dir: Path, data: dict, base_dir: Path) -> bool:
+    """The run folder's case.toml is the resolved case of ``data`` (output.directory aside, particles.from
+    compared as the absolute path the run wrote), the same test as ``cdsim run --resume``."""
+    from cdsim.config import CaseError, case_from_dict, load_case
+    from cdsim.run import comparable_case
 
     try:
-        old = tomllib.loads((run_dir / "case.toml").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        old = load_case(run_dir / "case.toml")
+    except (CaseError, OSError):
         return False
-    new = resolved_dict(case_from_dict(copy.deepcopy(data)))
-    for d in (old, new):
-        d.get("output", {}).pop("directory", None)
-    return old == new
+    return comparable_case(old, run_dir) == comparable_case(case_from_dict(copy.deepcopy(data)), base_dir)
 
 
 def plan_sweep(sweep: Sweep) -> None:
@@ -493,7 +492,7 @@ def plan_sweep(sweep: Sweep) -> None:
         summary = _read_json(d / "summary.json")
         if not (d / "case.toml").exists():
             pt.action, pt.reason = "run", ""
-        elif not _same_case(d, pt.data):
+        elif not _same_case(d, pt.data, sweep.base.parent.resolve()):
             pt.action, pt.reason = "run", "the case changed since the last run: running again (overwrite)"
         elif summary is None:
             pt.action, pt.reason = "run", "no summary.json (the run was killed): starting over"

@@ -201,6 +201,30 @@ def test_changed_case_is_planned_again(grid_sweep):
     assert all("changed" in r["reason"] for r in changed.rows)
 
 
+def test_rerun_skips_points_that_start_from_a_relative_state_file(tiny):
+    """A base case with particles.from relative to its own folder: the run writes the absolute path into its
+    case.toml, and the rerun must still recognise the same case and skip the finished points."""
+    from cdsim.config import load_case
+    from cdsim.run import run_case
+
+    prep = run_case(load_case(tiny / "tiny.toml", ["stages=[{name='compress', until={strain_xx=-0.138}, "
+                                                   "control={xx={strain_rate=-0.5}, yy={strain_rate=-0.5}, "
+                                                   "xy={strain_rate=0.0}}}]"]), tiny / "prep")
+    assert prep.exit_code == 0
+    text = TINY.replace("[particles]\ncount = 60\n", '[particles]\nfrom = "prep/checkpoint.h5"\n')
+    text = text.replace('radius = { distribution = "uniform", min = 0.8e-3, max = 1.2e-3 }\n', "")
+    text = text.replace("[cell]\npacking_fraction = 0.55\n", "")
+    text = text[:text.index("[[stages]]")] + text[text.index('[[stages]]\nname = "shear"'):]
+    write(tiny / "from_state.toml", text)
+    out = (tiny / "out").as_posix()
+    sw = write(tiny / "sweep.toml",
+               f'base = "from_state.toml"\noutput = "{out}"\n[grid]\n"contact.friction" = [0.1, 0.3]\n')
+    first = run_sweep(sw, workers=1)
+    assert first.exit_code == 0 and first.counts["ran"] == 2
+    again = run_sweep(sw, dry_run=True)
+    assert [r["action"] for r in again.rows] == ["skip", "skip"], [r["reason"] for r in again.rows]
+
+
 def test_failing_point_is_recorded_and_the_others_complete(tiny, monkeypatch):
     write(tiny / "sweep.toml", """\
 base = "tiny.toml"
