@@ -216,14 +216,11 @@ def clone(st):
 
 
 # --------------------------------------------------------------------------- per-step measurement
-def run_steps(case, st, nsteps: int, threads: int = 1, order: str = "forward", skip_tangential=None):
+def run_steps(case, st, nsteps: int, threads: int = 1, skip_tangential=None):
     """Step a copy of st under the shear controls; returns per-step records and the stepper."""
     c = case.model_copy(update={"solver": case.solver.model_copy(update={"threads": threads})})
     st = clone(st)
     stp = make_stepper(c, st, 1)
-    if order != "forward":   # not a case key (never faster, not robust on the hard cases): set on the stepper
-        stp.order = order
-        stp._alloc(stp.cap)
     if skip_tangential is not None:
         stp.skip_tangential = bool(skip_tangential) and stp.mu == 0.0
     stp.stats = True

@@ -63,8 +63,6 @@ class Detector:
         #: the same pairs in the same order
         self.kernel = ("parallel" if threads > 1 else "2d") if dim == 2 else "generic"
         self.counts = np.zeros(n + 1, np.int64)
-        self.last_carried = 0
-        self.last_old = 0
         self.offsets = neighbour_offsets(dim)
         self.bin_of = np.zeros(n, np.int64)
         self.order = np.zeros(n, np.int64)
@@ -103,8 +101,7 @@ class Detector:
             self.capacity = int(count * 1.3) + 16
         new.n = count
         new.margin = margin
-        self.last_old = int(np.count_nonzero(st.pairs.Pn[:st.pairs.n]))
-        self.last_carried = transfer_warm_start(st.pairs, new, st.n)
+        transfer_warm_start(st.pairs, new, st.n)
         st.pairs = new
         st.disp[:] = 0.0
         st.h_ref = st.h.copy()

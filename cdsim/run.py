@@ -38,11 +38,11 @@ from cdsim.step import Stepper, StepReport
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_LIMIT = 0, 1, 2, 3
 EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
-RUN_FILES = ("case.toml", "log.csv", "snapshots.h5", "snapshots.xdmf", "checkpoint.h5", "summary.json",
-             "failed_state.h5", "error.txt")
 #: written when the divergence guard stops a run: the state after the failing step (checkpoint.h5 keeps
 #: the last good one)
 FAILED_STATE = "failed_state.h5"
+RUN_FILES = ("case.toml", "log.csv", "snapshots.h5", "snapshots.xdmf", "checkpoint.h5", "summary.json",
+             FAILED_STATE, "error.txt")
 
 
 class RunInputError(Exception):

@@ -61,7 +61,6 @@ class StepReport:
     n_sliding: int
     n_impacting: int
     coordination: float      # 2 n_contacts / N
-    z_count: np.ndarray      # force-bearing contacts per particle (N,)
     max_overlap: float       # largest overlap at the end of the step [m] (>= 0)
     sigma: np.ndarray        # (d, d)
     kinetic_energy: float    # fluctuating translational + rotational, end of step
@@ -92,11 +91,9 @@ class Stepper:
         self.max_it = int(sv.max_iterations)
         self.use_max = sv.criterion == "max"
         self.relax = float(sv.relaxation)
-        # solver variants (issue 6, docs/performance.md): threads (solver.threads) and the contact order
-        # ("symmetric": not a case key, for benchmarks only: never faster, and not robust on the hard cases
-        # with the default stopping rule); the defaults are the serial forward sweep of the Verlet order
-        self.order = str(getattr(sv, "order", "forward"))
-        self.threads = int(getattr(sv, "threads", 1))
+        # threads (solver.threads, docs/performance.md): > 1 selects the block-parallel sweep and detection;
+        # the default is the serial forward sweep of the Verlet order
+        self.threads = int(sv.threads)
         if self.threads > 1:
             import numba
 
@@ -126,7 +123,6 @@ class Stepper:
         self.v_free = np.zeros_like(state.v)
         self.w_free = np.zeros_like(state.w)
         self.wraps = np.zeros((n, self.dim), np.int64)
-        self.z_count = np.zeros(n, np.int64)
         self.perm = np.zeros(0, np.int64)
         self.bstart = np.zeros(self.threads + 2, np.int64)
         self.part = np.zeros((self.threads, 4))
@@ -142,8 +138,6 @@ class Stepper:
         self.cj = np.zeros(cap, np.int32)
         (self.nx, self.ny, self.dsx, self.dsy, self.lx, self.ly, self.gap, self.rci, self.rcj, self.wn,
          self.wt, self.cn, self.ct, self.Pn, self.Pt, self.Jxx, self.Jxy, self.Jyy) = (f() for _ in range(18))
-        if self.order != "forward":
-            self.ident = np.arange(cap, dtype=np.int64)
         if self.threads > 1:
             self.perm = np.zeros(cap, np.int64)
 
@@ -189,14 +183,13 @@ class Stepper:
         cell_on = ctl.any_stress
         hdot_raw = ctl.free_hdot(hdot0, K0, V, h, hinv, dt)
         hbound = ctl.bounds(h)
-        hdot = np.zeros((d, d))
-        cd2d.clip_cell_rate(hdot, hdot_raw, hbound)
+        hdot = np.zeros((d, d))  # set from hdot_raw once the warm start is applied (nothing reads it before)
         inv_mh = 1.0 / ctl.mass if cell_on else 0.0
         # ---- narrow phase and local problems (left velocities with the start-of-step hdot)
         n_act, min_gap0, n_imp = cd2d.narrow_prepare_2d(
             pairs.n, pairs.pi, pairs.pj, pairs.shift, st.s, st.v, st.w, st.radius, self.inv_mass,
-            self.inv_inertia, h, hinv, hdot0, dt, alert, self.overlap_tol, self.e_n, self.e_t, pairs.Pn, pairs.Pt,
-            cell_on, ctl.mask, inv_mh, self.k_pair, self.ci, self.cj, self.nx, self.ny, self.dsx,
+            self.inv_inertia, h, hinv, hdot0, dt, alert, self.overlap_tol, self.e_n, self.e_t, self.mu, pairs.Pn,
+            pairs.Pt, cell_on, ctl.mask, inv_mh, self.k_pair, self.ci, self.cj, self.nx, self.ny, self.dsx,
             self.dsy, self.lx, self.ly, self.gap, self.rci, self.rcj, self.wn, self.wt, self.cn, self.ct,
             self.Pn, self.Pt, self.Jxx, self.Jxy, self.Jyy)
         # ---- free velocities, then the warm start applied as impulses
@@ -206,10 +199,6 @@ class Stepper:
         cd2d.apply_impulses_2d(n_act, self.ci, self.cj, self.nx, self.ny, self.rci, self.rcj, self.Pn,
                                self.Pt, st.v, st.w, self.inv_mass, self.inv_inertia, cell_on, self.Jxx,
                                self.Jxy, self.Jyy, inv_mh, hdot_raw)
-        if self.skip_tangential:
-            cd2d.clear_tangential_2d(n_act, self.ci, self.cj, self.nx, self.ny, self.rci, self.rcj, self.Pt, st.v,
-                                     st.w, self.inv_mass, self.inv_inertia, cell_on, self.Jxx, self.Jxy, self.Jyy,
-                                     inv_mh, hdot_raw)
         cd2d.clip_cell_rate(hdot, hdot_raw, hbound)
         if self.stats:
             warm = self.Pn[:n_act] > 0.0
@@ -223,11 +212,10 @@ class Stepper:
         rate_limited = bool(cd2d.clip_cell_rate(hdot, hdot_raw, hbound))
         # ---- report of the solved step
         Mc = np.zeros((d, d))
-        self.z_count[:] = 0
         (res_sq, res_max, sum_pn, n_pos, sum_pu, d_fric, min_end_gap, n_slide) = cd2d.contact_report_2d(
             n_act, self.ci, self.cj, self.nx, self.ny, self.dsx, self.dsy, self.lx, self.ly, self.gap,
             self.rci, self.rcj, self.wn, self.wt, self.cn, self.ct, self.Pn, self.Pt, self.mu, st.v, st.w,
-            hdot, dt, Mc, self.z_count)
+            hdot, dt, Mc)
         cd2d.store_warm_start(n_act, self.k_pair, self.Pn, self.Pt, pairs.Pn, pairs.Pt)
         mean_pn = sum_pn / n_pos if n_pos else 0.0
         if mean_pn > 0.0:
@@ -266,8 +254,8 @@ class Stepper:
                 Tinv = integer_inverse(T)
                 h_new = h_new @ T
                 hdot = hdot @ T
-                remap_reduced(st.s, Tinv.astype(np.int64), self.wraps)
-                remap_pair_shifts(pairs.n, pairs.pi, pairs.pj, pairs.shift, Tinv.astype(np.int64), self.wraps)
+                remap_reduced(st.s, Tinv, self.wraps)
+                remap_pair_shifts(pairs.n, pairs.pi, pairs.pj, pairs.shift, Tinv, self.wraps)
                 st.image[:] = (Tinv @ st.image.T).T + self.wraps
                 st.T_acc = st.T_acc @ T
                 st.h_ref = st.h_ref @ T
@@ -290,7 +278,7 @@ class Stepper:
         return StepReport(
             iterations=int(iters), converged=bool(conv), criterion=float(crit), residual=residual,
             residual_max=residual_max, n_active=int(n_act), n_contacts=int(n_pos), n_sliding=int(n_slide),
-            n_impacting=int(n_imp), coordination=2.0 * n_pos / st.n, z_count=self.z_count,
+            n_impacting=int(n_imp), coordination=2.0 * n_pos / st.n,
             max_overlap=float(max(0.0, -min_end_gap)) if n_act else 0.0, sigma=sigma,
             kinetic_energy=float(ke_t1 + ke_r1), translational_energy=float(ke_t1),
             cell_kinetic_energy=ctl.cell_kinetic_energy(st.hdot),
@@ -308,10 +296,6 @@ class Stepper:
             return cd2d.nlgs_solve_blocks_2d(n_act, self.perm, self.bstart, self.threads, self.part, *args, hdot,
                                              hdot_raw, hbound, self.relax, self.tol, self.min_it, self.max_it,
                                              self.use_max)
-        if self.order == "symmetric":
-            return cd2d.nlgs_solve_perm_2d(n_act, self.ident, self.order == "symmetric", *args, hdot, hdot_raw,
-                                           hbound, cell_on, self.Jxx, self.Jxy, self.Jyy, inv_mh, self.relax,
-                                           self.tol, self.min_it, self.max_it, self.use_max)
         return cd2d.nlgs_solve_2d_auto(n_act, *args, hdot, hdot_raw, hbound, cell_on, self.Jxx, self.Jxy,
                                        self.Jyy, inv_mh, self.relax, self.tol, self.min_it, self.max_it,
                                        self.use_max, self.skip_tangential)

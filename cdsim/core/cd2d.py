@@ -45,7 +45,7 @@ from cdsim.core import jit, pjit
 
 @jit
 def narrow_prepare_2d(npairs, pi, pj, pshift, s, v, w, radius, inv_m, inv_I, h, hinv, hdot0, dt, alert,
-                      overlap_tol, e_n, e_t, pairPn, pairPt, cell_on, smask, inv_mh,
+                      overlap_tol, e_n, e_t, mu, pairPn, pairPt, cell_on, smask, inv_mh,
                       k_pair, ci, cj, nx, ny, dsx, dsy, lx, ly, gap, rci, rcj, wn, wt, cn, ct, Pn, Pt,
                       Jxx, Jxy, Jyy):
     """Fill the active-contact arrays (k_pair ... Jyy) from the Verlet pairs; zero pairPn/pairPt of
@@ -136,8 +136,11 @@ def narrow_prepare_2d(npairs, pi, pj, pshift, s, v, w, radius, inv_m, inv_I, h, 
                 wtt += ctt
         wn[k] = 1.0 / wnn
         wt[k] = 1.0 / wtt
-        Pn[k] = pairPn[p]
-        Pt[k] = pairPt[p]
+        # warm start, projected on the friction cone of this scene: a no-op for a pair solved at the same mu
+        # (|Pt| <= mu Pn exactly), Pt = 0 at mu = 0 whatever state the run started from
+        pn = pairPn[p]
+        Pn[k] = pn
+        Pt[k] = min(max(pairPt[p], -mu * pn), mu * pn)
     return n, min_gap, n_imp
 
 
@@ -293,9 +296,8 @@ def nlgs_solve_2d(n, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt,
 
 @jit
 def contact_report_2d(n, ci, cj, nx, ny, dsx, dsy, lx, ly, gap, rci, rcj, wn, wt, cn, ct, Pn, Pt, mu,
-                      v, w, hdot, dt, M, z_count):
-    """Diagnostics of the solved step; fills M (2, 2) with sum P (x) l (impulse moment, add to it) and
-    z_count (N,) with the number of force-bearing contacts per particle (add to it).
+                      v, w, hdot, dt, M):
+    """Diagnostics of the solved step; fills M (2, 2) with sum P (x) l (impulse moment, add to it).
 
     Returns (res_sq, res_max, sum_pn, n_pos, sum_Pu, dissip_friction, min_end_gap, n_sliding):
     res_*: natural-map residual of the contact laws at the final velocities (impulse units), i.e. the
@@ -343,8 +345,6 @@ def contact_report_2d(n, ci, cj, nx, ny, dsx, dsy, lx, ly, gap, rci, rcj, wn, wt
         if pn > 0.0:
             sum_pn += pn
             n_pos += 1
-            z_count[i] += 1
-            z_count[j] += 1
             if mu > 0.0 and abs(pt) >= mu * pn * (1.0 - 1e-12) and abs(ut + ct[k]) > 0.0:
                 n_slide += 1
         sum_pu += pn * un + pt * ut
@@ -372,7 +372,7 @@ def store_warm_start(n, k_pair, Pn, Pt, pairPn, pairPt):
 
 # ---------------------------------------------------------------------------------------------------
 # Solver variants (issue 6). The default path above is unchanged; these are selected by
-# solver.order / solver.threads (cdsim/step.py) or called by the benchmarks.
+# the scene (mu = 0: normal-only sweep) or solver.threads (cdsim/step.py), or called by the benchmarks.
 
 
 @jit
@@ -436,40 +436,12 @@ def nlgs_sweep_2d_n(n, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, cn, Pn, Pt, v, in
 
 
 @jit
-def clear_tangential_2d(n, ci, cj, nx, ny, rci, rcj, Pt, v, w, inv_m, inv_I, cell_on, Jxx, Jxy, Jyy, inv_mh,
-                        hdot_raw):
-    """Remove a leftover tangential warm start (mu = 0 scene started from a frictional state): Pt <- 0 with
-    its impulse taken off v, w (and hdot_raw). Mutates Pt, v, w, hdot_raw. Returns the number cleared."""
-    m = 0
-    for k in range(n):
-        pt = Pt[k]
-        if pt == 0.0:
-            continue
-        m += 1
-        i = ci[k]
-        j = cj[k]
-        px = pt * ny[k]
-        py = -pt * nx[k]
-        v[j, 0] += px * inv_m[j]
-        v[j, 1] += py * inv_m[j]
-        v[i, 0] -= px * inv_m[i]
-        v[i, 1] -= py * inv_m[i]
-        w[j] += rcj[k] * pt * inv_I[j]
-        w[i] += rci[k] * pt * inv_I[i]
-        if cell_on:
-            hdot_raw[0, 0] += px * Jxx[k] * inv_mh
-            hdot_raw[0, 1] += px * Jxy[k] * inv_mh
-            hdot_raw[1, 1] += py * Jyy[k] * inv_mh
-        Pt[k] = 0.0
-    return m
-
-
-@jit
 def nlgs_solve_2d_auto(n, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt, mu, v, w, inv_m, inv_I,
                        hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax,
                        tol, min_it, max_it, use_max, skip_tangential):
     """nlgs_solve_2d, with the frictionless sweep when skip_tangential (requires mu = 0 and Pt = 0 on entry,
-    see clear_tangential_2d): mutates Pn, Pt, v, w, hdot, hdot_raw. Returns (iterations, converged, criterion)."""
+    as narrow_prepare_2d leaves it): mutates Pn, Pt, v, w, hdot, hdot_raw.
+    Returns (iterations, converged, criterion)."""
     if not skip_tangential:
         return nlgs_solve_2d(n, ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct, Pn, Pt, mu, v, w, inv_m,
                              inv_I, hdot, hdot_raw, hbound, cell_on, Jxx, Jxy, Jyy, inv_mh, relax,
