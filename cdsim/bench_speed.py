@@ -383,12 +383,6 @@ class Work:
         return math.sqrt(r2 / max(1, self.pb.n))
 
 
-def velocity_scale(pb: Problem) -> float:
-    """Relative-velocity scale of a problem: rms over contacts of |c_n| + the affine shear velocity."""
-    a = pb.arrays
-    return float(np.sqrt(np.mean(a["cn"] ** 2)) + abs(pb.hdot[0, 1]) * 2.0 * float(np.mean(a["rci"])) / 1.0)
-
-
 def solve_variant(pb: Problem, variant: str, tol: float, max_it: int, min_it: int = 1, mu=None,
                   relax: float = 1.0, threads: int = 2):
     """Solve a copy of pb with a variant and the stopping rule of cdsim at tolerance tol.

@@ -91,7 +91,7 @@ def run(case: Path = typer.Argument(..., help="case file (TOML)"),
                            progress=not quiet and not json_out)
     except RunInputError as e:
         _fail_input([("", str(e))])
-    if res.message.endswith("finished before, nothing to do"):  # run --resume on a finished run
+    if res.already_finished:  # run --resume on a finished run
         typer.echo(res.message, err=True)
         raise typer.Exit(res.exit_code)
     if json_out:

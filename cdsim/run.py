@@ -85,6 +85,8 @@ class RunResult:
     message: str
     out_dir: Path
     summary: dict
+    #: run --resume found the run already finished and did nothing
+    already_finished: bool = False
 
 
 class _Signals:
@@ -785,7 +787,7 @@ def run_or_resume(case: Case, out_dir: str | os.PathLike, *, case_source: str = 
             summary = {}
         code = int(summary.get("exit_code", EXIT_OK))
         return RunResult(code, summary.get("status", "completed"), f"{out}: finished before, nothing to do",
-                         out, summary)
+                         out, summary, already_finished=True)
     return resume_run(out, progress=progress)
 
 

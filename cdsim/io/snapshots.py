@@ -758,34 +758,35 @@ def read_snapshots(run_dir: str | Path) -> list[dict]:
     """
     run_dir = Path(run_dir)
     listed = _read_master(run_dir / MASTER_NAME)
-    d = listed["dim"]
-    out = []
-    for relpath in listed["paths"]:
-        with h5py.File(run_dir / relpath, "r") as f:
-            p, c = f["particles"], f["contacts"]
-            points = c["points"][()]
-            omega = p["angular_velocity"][()]
-            out.append(
-                {
-                    "step": int(f.attrs["step"]),
-                    "time": float(f.attrs["time"]),
-                    "stage": int(f.attrs["stage"]),
-                    "positions": p["position"][()][:, :d].copy(),
-                    "radius": p["radius"][()],
-                    "velocity": p["velocity"][()][:, :d].copy(),
-                    "angular_velocity": omega[:, 2].copy() if d == 2 else omega,
-                    "ids": p["id"][()],
-                    "contact_a": points[0::2, :d].copy(),
-                    "contact_b": points[1::2, :d].copy(),
-                    "normal_force": c["normal_force"][()],
-                    "tangential_force": c["tangential_force"][()],
-                    "particle_i": c["particle_i"][()],
-                    "particle_j": c["particle_j"][()],
-                    "h": f["cell/h"][()],
-                }
-            )
-            if "mass" in p:
-                out[-1]["mass"] = p["mass"][()]
-            if "hdot" in f["cell"]:
-                out[-1]["hdot"] = f["cell/hdot"][()]
+    return [read_frame(run_dir / relpath, listed["dim"]) for relpath in listed["paths"]]
+
+
+def read_frame(path: str | Path, dim: int) -> dict:
+    """One frame file as :func:`read_snapshots` gives it (with ``mass`` and ``hdot`` when the file has them)."""
+    d = dim
+    with h5py.File(path, "r") as f:
+        p, c = f["particles"], f["contacts"]
+        points = c["points"][()]
+        omega = p["angular_velocity"][()]
+        out = {
+            "step": int(f.attrs["step"]),
+            "time": float(f.attrs["time"]),
+            "stage": int(f.attrs["stage"]),
+            "positions": p["position"][()][:, :d].copy(),
+            "radius": p["radius"][()],
+            "velocity": p["velocity"][()][:, :d].copy(),
+            "angular_velocity": omega[:, 2].copy() if d == 2 else omega,
+            "ids": p["id"][()],
+            "contact_a": points[0::2, :d].copy(),
+            "contact_b": points[1::2, :d].copy(),
+            "normal_force": c["normal_force"][()],
+            "tangential_force": c["tangential_force"][()],
+            "particle_i": c["particle_i"][()],
+            "particle_j": c["particle_j"][()],
+            "h": f["cell/h"][()],
+        }
+        if "mass" in p:
+            out["mass"] = p["mass"][()]
+        if "hdot" in f["cell"]:
+            out["hdot"] = f["cell/hdot"][()]
     return out

@@ -27,6 +27,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from cdsim.io.snapshots import read_frame
+
 try:  # Python >= 3.11
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover
@@ -319,7 +321,8 @@ class RunFolder:
         """Snapshot ``k`` (0-based; negative counts from the end, -1 = last) as read_snapshots gives it.
 
         Keys: index, step, time, stage, dim, positions (N, d), radius, velocity (N, d), angular_velocity,
-        ids, contact_a, contact_b (nc, d), normal_force, tangential_force, particle_i, particle_j, h (d, d).
+        ids, contact_a, contact_b (nc, d), normal_force, tangential_force, particle_i, particle_j, h (d, d), and
+        mass, hdot when the frame has them (cdsim.io.snapshots.read_frame).
         """
         table = self.frame_table()
         if not table:
@@ -330,25 +333,7 @@ class RunFolder:
         row = table[k]
         with h5py.File(row["path"], "r") as f:
             d = int(f.attrs["dim"])
-            p, c = f["particles"], f["contacts"]
-            points = c["points"][()]
-            omega = p["angular_velocity"][()]
-            return {
-                "index": row["index"], "step": int(f.attrs["step"]), "time": float(f.attrs["time"]),
-                "stage": int(f.attrs["stage"]), "dim": d,
-                "positions": p["position"][()][:, :d].copy(),
-                "radius": p["radius"][()],
-                "velocity": p["velocity"][()][:, :d].copy(),
-                "angular_velocity": omega[:, 2].copy() if d == 2 else omega,
-                "ids": p["id"][()],
-                "contact_a": points[0::2, :d].copy(),
-                "contact_b": points[1::2, :d].copy(),
-                "normal_force": c["normal_force"][()],
-                "tangential_force": c["tangential_force"][()],
-                "particle_i": c["particle_i"][()],
-                "particle_j": c["particle_j"][()],
-                "h": f["cell/h"][()],
-            }
+        return {"index": row["index"], "dim": d, **read_frame(row["path"], d)}
 
 
 def _checkpoint_observables(f: h5py.File, attrs: dict) -> dict:
