@@ -69,12 +69,11 @@ def shear_stage():
 
 
 def make_stepper(case, st, stage: int = 0):
-    from cdsim.control import CellControl, auto_max_strain_rate
+    from cdsim.control import stage_control
     from cdsim.step import Stepper
 
     stp = Stepper(case, st)
-    ctl = CellControl.from_stage(case.stages[stage], 2, st.cell_mass, auto_max_strain_rate(st.radius, DT))
-    stp.set_stage(ctl, DT)
+    stp.set_stage(*stage_control(case, stage, st.radius, st.cell_mass))
     return stp
 
 

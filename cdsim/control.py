@@ -140,3 +140,13 @@ class CellControl:
 
     def cell_kinetic_energy(self, hdot: np.ndarray) -> float:
         return float(0.5 * self.mass * sum(hdot[k, l] ** 2 for k, l in self.stress_comps))
+
+
+def stage_control(case, k: int, radius: np.ndarray, cell_mass: float) -> tuple[CellControl, float]:
+    """(cell control, dt) of stage ``k`` of ``case`` as a run uses them: the stage's dt or the case's, the
+    rate bound of cell.max_strain_rate ("auto": :func:`auto_max_strain_rate` at that dt)."""
+    stage = case.stages[k]
+    dt = stage.dt or case.simulation.dt
+    bound = case.cell.max_strain_rate
+    max_rate = auto_max_strain_rate(radius, dt) if bound == "auto" else float(bound)
+    return CellControl.from_stage(stage, case.dim, cell_mass, max_rate), dt

@@ -28,7 +28,7 @@ import numpy as np
 from cdsim import __version__
 from cdsim.cell import deformation_gradient, strain_components, stress_invariants, unremapped
 from cdsim.config import COMPONENTS, Case, component_index, dump_resolved
-from cdsim.control import CellControl, auto_max_strain_rate
+from cdsim.control import CellControl, stage_control
 from cdsim.detect import CellTooSmallError
 from cdsim.initial import initial_state
 from cdsim.io.checkpoint import save_state
@@ -381,10 +381,7 @@ class Run:
         limit_hit = []
         for k in range(st.stage, len(case.stages)):
             stage = case.stages[k]
-            dt = stage.dt or case.simulation.dt
-            max_rate = (auto_max_strain_rate(st.radius, dt) if case.cell.max_strain_rate == "auto"
-                        else float(case.cell.max_strain_rate))
-            control = CellControl.from_stage(stage, dim, st.cell_mass, max_rate)
+            control, dt = stage_control(case, k, st.radius, st.cell_mass)
             self.stepper.set_stage(control, dt)
             if st.stage != k or st.stage_step == 0:
                 st.stage = k
