@@ -345,10 +345,11 @@ def case_mu_of_inertial(work: Path, size: dict, seed: int = 301) -> tuple[list[C
 # --------------------------------------------------------------------------- analytic
 def analytic_checks() -> list[Check]:
     """Exact CD results computed with the real kernels (not re-implemented): each compared to its formula."""
+    from cdsim import phases
     from cdsim.config import case_from_dict
     from cdsim.control import CellControl
-    from cdsim.core import cd2d
     from cdsim.initial import state_from_arrays
+    from cdsim.state import CellBody, Contacts
     from cdsim.step import Stepper
 
     checks = []
@@ -379,39 +380,44 @@ def analytic_checks() -> list[Check]:
                             f"{e}", e - 1e-12, e + 1e-12, "exact", "Newton's law (seed eq. 4)", err < 1e-12,
                             "gap 1e-5 at the start: impact inside the step"))
     # 2. stick / slip threshold: free disk pressed on a fixed one with normal load N and tangential T:
-    #    a disk (I = m r^2/2) sticks iff T <= 3 mu N (it can roll), slides above
+    #    a disk (I = m r^2/2) sticks iff T <= 3 mu N (it can roll), slides above. One contact built by hand
+    #    (grain 0 fixed: inv_m = inv_I = 0; n = +y, t = z x n = -x; no cell), solved by the run's solve phase
     m, r, dt, N, mu = 2.0, 0.5, 1e-3, 10.0, 0.4
     I_ = 0.5 * m * r * r
-    z2 = np.zeros((2, 2))
+    inv_m, inv_I = np.array([0.0, 1 / m]), np.array([0.0, 1 / I_])
+
+    def one_contact():
+        C = Contacts.allocate(2, 1, False)
+        C.i[0], C.j[0] = 0, 1
+        C.frame[0] = [[0.0, 1.0], [-1.0, 0.0]]
+        C.ri[0] = C.rj[0] = r
+        C.wn[0] = m
+        C.wt[0] = 1.0 / (1 / m + r * r / I_)
+        z = np.zeros((2, 2))
+        return C, CellBody(z.copy(), z.copy(), np.full((2, 2), np.inf), np.zeros((0, 2), np.int64), z.copy(), 0.0)
+
     for ratio, expect in ((0.99, "stick"), (1.01, "slide")):
         T = ratio * 3 * mu * N
         v = np.array([[0.0, 0.0], [-dt * T / m, -dt * N / m]])
-        w = np.zeros(2)
-        Pn, Pt = np.zeros(1), np.zeros(1)
-        cd2d.nlgs_solve_2d(1, np.array([0], np.int32), np.array([1], np.int32), np.zeros(1), np.ones(1),
-                           np.zeros(1), np.zeros(1), np.array([r]), np.array([r]), np.array([m]),
-                           np.array([1.0 / (1 / m + r * r / I_)]), np.zeros(1), np.zeros(1), Pn, Pt, mu, v, w,
-                           np.array([0.0, 1 / m]), np.array([0.0, 1 / I_]), z2.copy(), z2.copy(),
-                           np.full((2, 2), np.inf), False, np.zeros(1), np.zeros(1), np.zeros(1), 0.0, 1.0, 1e-14,
-                           1, 100, False)
-        slid = abs(Pt[0]) >= mu * Pn[0] * (1 - 1e-12)
-        checks.append(Check("analytic", f"T = {ratio} x 3 mu N: {expect}s", abs(Pt[0]) / (mu * Pn[0]), math.nan,
+        w = np.zeros((2, 3))
+        C, cell = one_contact()
+        phases.solve(1, C, v, w, inv_m, inv_I, cell, mu, 1e-14, 1, 100, False)
+        Pn, Pt = C.P[0]
+        slid = abs(Pt) >= mu * Pn * (1 - 1e-12)
+        checks.append(Check("analytic", f"T = {ratio} x 3 mu N: {expect}s", abs(Pt) / (mu * Pn), math.nan,
                             "|Pt| / mu Pn < 1 (stick) or = 1 (slide)", 0, 1, "exact",
                             "Coulomb (seed eq. 3) with rolling (W_tt = 3/m)", slid == (expect == "slide")))
     # 3. rolling: a disk launched sliding at v0 on a rough fixed disk, pressed by a constant load, ends
-    #    rolling at v0 / (1 + I/(m r^2)) = 2/3 v0 (kernels stepped with the load in the free velocity)
+    #    rolling at v0 / (1 + I/(m r^2)) = 2/3 v0 (the phases stepped as the Stepper does: the load in the free
+    #    velocity, the previous step's impulse applied as the warm start, then the solve)
     v0, g = 1.0, 50.0
     v = np.array([[0.0, 0.0], [-v0, 0.0]])  # tangent t = (-n_y, n_x) = -x for n = +y: u_t = +v0
-    w = np.zeros(2)
-    Pn, Pt = np.zeros(1), np.zeros(1)
+    w = np.zeros((2, 3))
+    C, cell = one_contact()
     for _ in range(2000):
         v[1, 1] -= dt * g  # load towards the support
-        cd2d.nlgs_solve_2d(1, np.array([0], np.int32), np.array([1], np.int32), np.zeros(1), np.ones(1),
-                           np.zeros(1), np.zeros(1), np.array([r]), np.array([r]), np.array([m]),
-                           np.array([1.0 / (1 / m + r * r / I_)]), np.zeros(1), np.zeros(1), Pn, Pt, 0.3, v, w,
-                           np.array([0.0, 1 / m]), np.array([0.0, 1 / I_]), z2.copy(), z2.copy(),
-                           np.full((2, 2), np.inf), False, np.zeros(1), np.zeros(1), np.zeros(1), 0.0, 1.0, 1e-14,
-                           1, 100, False)
+        phases.warm_start(1, C, v, w, inv_m, inv_I, cell)
+        phases.solve(1, C, v, w, inv_m, inv_I, cell, 0.3, 1e-14, 1, 100, False)
     vend = abs(v[1, 0])
     checks.append(Check("analytic", "rolling speed after sliding / v0", vend / v0, abs(vend / v0 - 2 / 3),
                         "2/3 (disk)", 2 / 3 - 1e-9, 2 / 3 + 1e-9, "exact", "rigid body + Coulomb",

@@ -1,4 +1,4 @@
-"""Speed benchmark (issue 6): dense 2D packings under quasi-static simple shear, N = 10^3 .. 10^5.
+"""Speed benchmark (issue 6): dense packings under quasi-static simple shear, N = 10^3 .. 10^5.
 
 ``cdsim bench speed [--quick] [--out DIR] [--sizes ...]`` (or ``python scripts/bench_speed.py``) writes
 speed.md and speed.csv (one row per N, one row per variant measurement) into the report folder.
@@ -13,10 +13,14 @@ hundred steps under the benchmark controls. This is a dense sheared packing (phi
 not a steady state; the rate of contacts updates and the detection cost depend on density and contact
 count, not on strain history. N = 10^5 uses fewer preparation steps (--quick: fewer everywhere).
 
-Everything measured through Stepper.step (cdsim/step.py), which times its phases (detection, narrow
-phase, solve, rest) and, with stats=True, counts warm-started contacts. Variant comparisons are
-interleaved in one process on the same captured contact problems (copies of the solver's arrays), so
-that the machine's noise (a shared 2-core box) hits them alike; medians of repeats are reported.
+Everything is measured through Stepper.step (cdsim/step.py) with a wrapped backend: :class:`TimedPhases`
+forwards every phase function of cdsim/phases.py, times them (and the neighbour-list rebuilds of the
+Stepper's detector) and counts warm-started contacts from the Contacts arrays (P_n > 0 after the narrow
+phase, and still > 0 after the solve). Variant comparisons are interleaved in one process on the same
+captured contact problems (:class:`CapturePhases`: copies of the Contacts, velocities and cell the solve
+phase received), so that the machine's noise (a shared 2-core box) hits them alike; medians of repeats are
+reported. The functions take the dimension from the state (d = 2 or 3) where it costs nothing; the
+d = 2 specialised detection kernels are measured in 2D only.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import time
 import tracemalloc
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -42,106 +47,155 @@ RATE = 1.0
 DT = 2.0e-4
 RADIUS = {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}
 SIZES = (1000, 10000, 100000)
-#: N -> (prepared N, tiles along x, along y, shear steps after tiling): 10^5 grains are a tiled 10^4 packing
-TILED = {100000: (10000, 2, 5, 10)}
+#: packing fraction of the generated gas per dimension (the 3D generator reaches about 0.4)
+GAS_PHI = {2: 0.8, 3: 0.4}
+#: (d, N) -> (prepared N, tiles per axis, shear steps after tiling): 10^5 grains are a tiled 10^4 packing (a
+#: genuine one costs more than the whole benchmark in its compression: docs/performance.md)
+TILED = {(2, 100000): (10000, (2, 5), 10), (3, 100000): (10000, (2, 5, 1), 10)}
+#: (d, N) -> (compression steps, shear steps) where the default (300, 200) does not apply
+PREP: dict = {}
+#: the largest N per dimension with the frictionless scene, the accelerators, the solve variants on captured
+#: problems (3D: time on a 2-core machine)
+FRICTIONLESS_MAX = {2: 10000, 3: 1000}
+ACCELERATORS_MAX = {2: 10000, 3: 1000}
+VARIANTS_MAX = {2: 100000, 3: 10000}
+#: the phase functions of a backend (cdsim/phases.py), all forwarded and timed by TimedPhases
+PHASES = ("kinetic", "free_velocities", "narrow_phase", "warm_start", "solve", "contact_report", "store_warm_start",
+          "integrate_positions", "remap", "remove_drift", "velocity_jump")
 
 
 # --------------------------------------------------------------------------- cases and preparation
-def case_dict(n: int, friction: float, seed: int, stages: list, threads: int = 1) -> dict:
+def case_dict(n: int, friction: float, seed: int, stages: list, threads: int = 1, dim: int = 2) -> dict:
     return {
-        "simulation": {"dimension": 2, "seed": seed, "dt": DT},
+        "simulation": {"dimension": dim, "seed": seed, "dt": DT},
         "particles": {"count": n, "density": RHO, "radius": dict(RADIUS)},
         "contact": {"friction": friction},
-        "cell": {"packing_fraction": 0.8},
+        "cell": {"packing_fraction": GAS_PHI[dim]},
         "solver": {"max_iterations": 5000, "threads": threads},
         "stages": stages,
     }
 
 
-def iso_stage():
-    return {"name": "compress", "until": {"steps": 1},
-            "control": {"xx": {"stress": P0}, "yy": {"stress": P0}, "xy": {"stress": 0.0}}}
+def _components(dim: int):
+    from cdsim.config import COMPONENTS
+
+    return COMPONENTS[dim]
 
 
-def shear_stage():
-    return {"name": "shear", "until": {"steps": 1},
-            "control": {"xx": {"strain_rate": 0.0}, "yy": {"strain_rate": 0.0}, "xy": {"strain_rate": RATE}}}
+def iso_stage(dim: int = 2):
+    control = {c: {"stress": P0 if c[0] == c[1] else 0.0} for c in _components(dim)}
+    return {"name": "compress", "until": {"steps": 1}, "control": control}
 
 
-def make_stepper(case, st, stage: int = 0):
+def shear_stage(dim: int = 2):
+    """Simple shear at xy rate RATE. 2D: fully strain-controlled (xx, yy fixed; the scene of the published 2D
+    table). 3D: at constant sigma_yy = P0 (yy stress-controlled: the cell body is in the sweep), xx, zz, xz, yz
+    fixed."""
+    control = {c: {"strain_rate": RATE if c == "xy" else 0.0} for c in _components(dim)}
+    if dim == 3:
+        control["yy"] = {"stress": P0}
+    return {"name": "shear", "until": {"steps": 1}, "control": control}
+
+
+def make_stepper(case, st, stage: int = 0, backend=None):
     from cdsim.control import stage_control
     from cdsim.step import Stepper
 
-    stp = Stepper(case, st)
+    stp = Stepper(case, st) if backend is None else Stepper(case, st, backend=backend)
     stp.set_stage(*stage_control(case, stage, st.radius, st.cell_mass))
     return stp
 
 
-def prepare(n: int, friction: float, seed: int, folder: Path, n_compress: int, n_shear: int, log=print):
+def prepare(n: int, friction: float, seed: int, folder: Path, n_compress: int, n_shear: int, log=print,
+            dim: int = 2):
     """A dense sheared packing (see module doc), cached as a cdsim checkpoint in folder."""
     from cdsim.config import case_from_dict
     from cdsim.initial import initial_state
     from cdsim.io.checkpoint import load_state, save_state
 
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"packing_N{n}_mu{friction:g}_s{seed}_c{n_compress}_s{n_shear}.h5"
-    case = case_from_dict(case_dict(n, friction, seed, [iso_stage(), shear_stage()]))
+    tag = "" if dim == 2 else f"{dim}d_"
+    path = folder / f"packing_{tag}N{n}_mu{friction:g}_s{seed}_c{n_compress}_s{n_shear}.h5"
+    case = case_from_dict(case_dict(n, friction, seed, [iso_stage(dim), shear_stage(dim)], dim=dim))
     if path.exists():
         st, _ = load_state(path)
         return case, st
-    if n in TILED:
-        base, kx, ky, n_more = TILED[n]
-        _, st0 = prepare(base, friction, seed, folder, *_settings(False, base)["prep"], log=log)
-        st = tile(st0, kx, ky)
+    if (dim, n) in TILED:
+        base, reps, n_more = TILED[(dim, n)]
+        _, st0 = prepare(base, friction, seed, folder, *_settings(False, base, dim)["prep"], log=log, dim=dim)
+        st = tile(st0, *reps)
         stp = make_stepper(case, st, 1)
         t0 = time.perf_counter()
         for _ in range(n_more):
             rep = stp.step(st)
-        log(f"  N={n}: {base} grains tiled {kx} x {ky}, sheared {n_more} steps, Z={rep.coordination:.2f} "
-            f"({time.perf_counter() - t0:.1f} s)")
+        log(f"  N={n}: {base} grains tiled {' x '.join(map(str, reps))}, sheared {n_more} steps, "
+            f"Z={rep.coordination:.2f} ({time.perf_counter() - t0:.1f} s)")
         save_state(st, path)
         return case, st
+    every = 100 if n >= 10000 else 0   # progress lines for the long preparations
+
+    def progress(k, stp, rep, what):
+        if every and (k + 1) % every == 0:
+            log(f"    {what} {k + 1}: phi={stp.packing_fraction(st):.4f} Z={rep.coordination:.2f} "
+                f"iterations={rep.iterations} ({time.perf_counter() - t0:.1f} s)")
+
     t0 = time.perf_counter()
-    st = initial_state(case)
-    log(f"  prepare N={n} mu={friction:g}: gas at phi 0.8 in {time.perf_counter() - t0:.1f} s")
-    stp = make_stepper(case, st, 0)
-    for _ in range(n_compress):
-        stp.step(st)
-    log(f"  compressed {n_compress} steps, phi={stp.packing_fraction(st):.4f} ({time.perf_counter() - t0:.1f} s)")
-    st.hdot[:] = 0.0
+    if n_shear > 0 and n_compress > 0:
+        # the compressed packing is cached too (the same state as without the cache: checkpoints are exact)
+        _, st = prepare(n, friction, seed, folder, n_compress, 0, log=log, dim=dim)
+    else:
+        st = initial_state(case)
+        log(f"  prepare N={n} mu={friction:g}: gas at phi {GAS_PHI[dim]} in {time.perf_counter() - t0:.1f} s")
+        stp = make_stepper(case, st, 0)
+        for k in range(n_compress):
+            progress(k, stp, stp.step(st), "compression step")
+        log(f"  compressed {n_compress} steps, phi={stp.packing_fraction(st):.4f} "
+            f"({time.perf_counter() - t0:.1f} s)")
+        st.hdot[:] = 0.0
+        if n_shear == 0:
+            save_state(st, path)
+            return case, st
     stp = make_stepper(case, st, 1)
-    for _ in range(n_shear):
+    for k in range(n_shear):
         rep = stp.step(st)
-    log(f"  sheared {n_shear} steps, Z={rep.coordination:.2f} ({time.perf_counter() - t0:.1f} s)")
+        progress(k, stp, rep, "shear step")
+    log(f"  sheared {n_shear} steps, phi={stp.packing_fraction(st):.4f}, Z={rep.coordination:.2f} "
+        f"({time.perf_counter() - t0:.1f} s)")
     save_state(st, path)
     return case, st
 
 
-def tile(st, kx: int, ky: int):
-    """The periodic packing st repeated kx x ky times (cell h diag(kx, ky)), with its Verlet pairs and their
-    warm-start impulses carried over: a dense packing of kx ky N grains without a long preparation.
-    The copies are identical at first; the Gauss-Seidel order (by bin over the whole cell) differs from copy
-    to copy, so they part at round-off level and the solver sees the whole system."""
+def tile(st, *reps: int):
+    """The periodic packing st repeated reps[a] times along each axis a (cell h diag(reps)), with its Verlet
+    pairs and their warm-start impulses (and tangents) carried over: a dense packing of prod(reps) N grains
+    without a long preparation. The copies are identical at first; the Gauss-Seidel order (by bin over the
+    whole cell) differs from copy to copy, so they part at round-off level and the solver sees the whole
+    system."""
     from cdsim.control import auto_cell_mass
     from cdsim.state import PairList, SimState
 
+    d = st.dim
+    if len(reps) != d:
+        raise ValueError(f"tile: {len(reps)} repetitions for a {d}D state")
     n = st.n
-    K = kx * ky
-    D = np.diag([float(kx), float(ky)])
-    cps = [(a, b) for b in range(ky) for a in range(kx)]
-    s = np.concatenate([np.stack([(st.s[:, 0] + a) / kx, (st.s[:, 1] + b) / ky], 1) for a, b in cps])
+    R = np.array(reps, np.int64)
+    K = int(np.prod(R))
+    D = np.diag(R.astype(float))
+    # copy c at lattice position cps[c] (x fastest)
+    cps = np.stack(np.unravel_index(np.arange(K), tuple(reps[::-1])), 1)[:, ::-1]
+    s = np.concatenate([(st.s + c) / R for c in cps])
     rep = lambda x: np.concatenate([x] * K)  # noqa: E731
     p = st.pairs
     m = p.n
     pi, pj, sh = p.pi[:m].astype(np.int64), p.pj[:m].astype(np.int64), p.shift[:m].astype(np.int64)
+    stride = np.concatenate([[1], np.cumprod(R[:-1])])
     new_i, new_j, new_s = [], [], []
-    for c, (a, b) in enumerate(cps):
-        a2 = a + sh[:, 0]
-        b2 = b + sh[:, 1]
-        cj = (b2 % ky) * kx + (a2 % kx)
+    for c, a in enumerate(cps):
+        a2 = a[None, :] + sh
+        cj = ((a2 % R) * stride).sum(1)
         gi = c * n + pi
         gj = cj * n + pj
-        gs = np.stack([a2 // kx, b2 // ky], 1)
+        gs = a2 // R
         swap = gi > gj   # keep pi < pj: the same pair seen from j (impulse components unchanged)
         gi2 = np.where(swap, gj, gi)
         gj2 = np.where(swap, gi, gj)
@@ -149,19 +203,19 @@ def tile(st, kx: int, ky: int):
         new_i.append(gi2)
         new_j.append(gj2)
         new_s.append(gs)
-    pairs = PairList.empty(2, int(K * m * 1.3) + 16)
+    pairs = PairList.empty(d, int(K * m * 1.3) + 16)
     M = K * m
     pairs.pi[:M] = np.concatenate(new_i)
     pairs.pj[:M] = np.concatenate(new_j)
     pairs.shift[:M] = np.concatenate(new_s)
-    pairs.Pn[:M] = rep(p.Pn[:m])
-    pairs.Pt[:M] = rep(p.Pt[:m])
+    pairs.P[:M] = rep(p.P[:m])
+    pairs.tangent[:M] = rep(p.tangent[:m])
     pairs.n = M
     pairs.margin = p.margin
     h = st.h @ D
-    out = SimState(dim=2, s=s, v=rep(st.v), w=rep(st.w), radius=rep(st.radius), mass=rep(st.mass),
-                   inertia=rep(st.inertia), ids=np.arange(K * n, dtype=np.int64), image=np.zeros((K * n, 2), np.int64),
-                   disp=rep(st.disp), h=h, hdot=st.hdot @ D, T_acc=np.eye(2, dtype=np.int64), h0_run=h.copy(),
+    out = SimState(dim=d, s=s, v=rep(st.v), w=rep(st.w), radius=rep(st.radius), mass=rep(st.mass),
+                   inertia=rep(st.inertia), ids=np.arange(K * n, dtype=np.int64), image=np.zeros((K * n, d), np.int64),
+                   disp=rep(st.disp), h=h, hdot=st.hdot @ D, T_acc=np.eye(d, dtype=np.int64), h0_run=h.copy(),
                    h0_stage=h.copy(), h_ref=st.h_ref @ D, pairs=pairs, dt_prev=st.dt_prev)
     out.cell_mass = auto_cell_mass(out.mass, out.radius, out.h)
     return out
@@ -214,47 +268,157 @@ def clone(st):
     return copy.deepcopy(st)
 
 
+# --------------------------------------------------------------------------- wrapped backends
+class Backend:
+    """A backend that forwards every phase function to ``base`` (cdsim.phases by default): the Stepper calls
+    ``backend.<phase>(...)``, so a subclass sees (and may time or copy) every phase's arguments."""
+
+    def __init__(self, base=None):
+        if base is None:
+            from cdsim import phases as base
+        self.base = base
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "base":   # not set yet (copy / pickle): no recursion
+            raise AttributeError(name)
+        return getattr(self.base, name)
+
+
+class TimedPhases(Backend):
+    """Times every phase of ``base`` (accumulated until ``reset``: ``times`` the process CPU time, ``wall`` the
+    wall-clock time [s]), the neighbour-list rebuilds of a watched detector (key ``"detect"``), and counts the
+    warm-started contacts of the last step: ``n_warm`` (P_n > 0 after the narrow phase, i.e. carried over from
+    the previous step) and ``n_warm_hit`` (of those, still P_n > 0 after the solve). The counts are taken
+    outside the timed calls. CPU time is the measure on a shared machine: wall time also counts the time
+    slices other processes take from this one (see the module doc)."""
+
+    def __init__(self, base=None):
+        super().__init__(base)
+        for name in PHASES:
+            if name not in ("narrow_phase", "solve"):
+                setattr(self, name, self._timed(name))
+        self.reset()
+
+    def reset(self) -> None:
+        self.times = dict.fromkeys((*PHASES, "detect"), 0.0)
+        self.wall = dict.fromkeys((*PHASES, "detect"), 0.0)
+        self.n_warm = 0
+        self.n_warm_hit = 0
+        self._warm = None
+
+    def _add(self, name: str, t0: tuple[float, float]) -> None:
+        self.times[name] += time.process_time() - t0[0]
+        self.wall[name] += time.perf_counter() - t0[1]
+
+    def _timed(self, name: str):
+        f = getattr(self.base, name)
+
+        def call(*args, **kwargs):
+            t0 = _tic()
+            out = f(*args, **kwargs)
+            self._add(name, t0)
+            return out
+
+        call.__name__ = name
+        return call
+
+    def narrow_phase(self, pairs, C, *args, **kwargs):
+        t0 = _tic()
+        out = self.base.narrow_phase(pairs, C, *args, **kwargs)
+        self._add("narrow_phase", t0)
+        n = out[0]
+        self._warm = C.P[:n, 0] > 0.0
+        self.n_warm = int(np.count_nonzero(self._warm))
+        return out
+
+    def solve(self, n, C, *args, **kwargs):
+        t0 = _tic()
+        out = self.base.solve(n, C, *args, **kwargs)
+        self._add("solve", t0)
+        if self._warm is not None and self._warm.shape[0] == n:
+            self.n_warm_hit = int(np.count_nonzero(self._warm & (C.P[:n, 0] > 0.0)))
+        return out
+
+    def watch(self, detector) -> None:
+        """Time detector.rebuild (the Stepper's neighbour-list rebuilds) under the key "detect"."""
+        rebuild = detector.rebuild
+
+        def timed_rebuild(st, margin):
+            t0 = _tic()
+            rebuild(st, margin)
+            self._add("detect", t0)
+
+        detector.rebuild = timed_rebuild
+
+
+def _tic() -> tuple[float, float]:
+    """(process CPU time, wall time) now."""
+    return time.process_time(), time.perf_counter()
+
+
+def cpu_time_of(threads: int):
+    """The clock of a measurement: process CPU time for serial code, wall time for a multi-threaded one (process
+    time would add up the threads)."""
+    return time.process_time if threads <= 1 else time.perf_counter
+
+
 # --------------------------------------------------------------------------- per-step measurement
-def run_steps(case, st, nsteps: int, threads: int = 1, skip_tangential=None):
-    """Step a copy of st under the shear controls; returns per-step records and the stepper."""
+def run_steps(case, st, nsteps: int, threads: int = 1, tangential=None):
+    """Step a copy of st under the shear controls; returns per-step records and the stepper.
+
+    tangential: None keeps the Stepper's choice (the normal-only sweep when mu = 0); True forces the full
+    (frictional) sweep at mu = 0, for the comparison. Records: cpu and wall (the step's process CPU and wall
+    time), detect (neighbour-list rebuild), narrow (narrow phase + free velocities + warm start), solve, rest
+    (the remainder of the step), the time of every phase (``phase_<name>``), all CPU time [s] (with 2 threads
+    the CPU time of both), solve_wall; iterations, contact counts, warm-start counts, residual."""
     c = case.model_copy(update={"solver": case.solver.model_copy(update={"threads": threads})})
     st = clone(st)
-    stp = make_stepper(c, st, 1)
-    if skip_tangential is not None:
-        stp.skip_tangential = bool(skip_tangential) and stp.mu == 0.0
-    stp.stats = True
+    tp = TimedPhases()
+    stp = make_stepper(c, st, 1, backend=tp)
+    tp.watch(stp.detector)
+    if tangential is not None:
+        stp.tangential = bool(tangential) or stp.mu != 0.0
     recs = []
     for _ in range(nsteps):
-        t0 = time.perf_counter()
+        tp.reset()
+        t0 = _tic()
         rep = stp.step(st)
-        wall = time.perf_counter() - t0
-        td, tn, ts, tr = stp.last_times
-        recs.append(dict(wall=wall, detect=td, narrow=tn, solve=ts, rest=tr, iters=rep.iterations,
+        cpu = time.process_time() - t0[0]
+        wall = time.perf_counter() - t0[1]
+        T = tp.times
+        narrow = T["narrow_phase"] + T["free_velocities"] + T["warm_start"]
+        recs.append(dict(cpu=cpu, wall=wall, detect=T["detect"], narrow=narrow, solve=T["solve"],
+                         solve_wall=tp.wall["solve"], rest=cpu - T["detect"] - narrow - T["solve"],
+                         iters=rep.iterations,
                          n_active=rep.n_active, n_contacts=rep.n_contacts, rebuilt=rep.rebuilt,
-                         warm=stp.n_warm, warm_hit=stp.n_warm_hit, residual=rep.residual))
+                         warm=tp.n_warm, warm_hit=tp.n_warm_hit, residual=rep.residual,
+                         **{f"phase_{k}": v for k, v in T.items()}))
     return recs, stp, st
 
 
 def rebuild_time(st, threads: int, kernel: str | None, repeats: int):
-    """Median wall time of a full neighbour-list rebuild (binning + candidate pairs + warm-start transfer)."""
+    """Median time (CPU; wall with threads) of a full neighbour-list rebuild (binning + candidate pairs +
+    warm-start transfer)."""
     from cdsim.detect import Detector
 
+    clock = cpu_time_of(threads)
     times = []
     for _ in range(repeats):
         s2 = clone(st)
-        det = Detector(2, s2.n, threads=threads)
+        det = Detector(st.dim, s2.n, threads=threads)
         if kernel:
             det.kernel = kernel
         det.capacity = max(det.capacity, int(st.pairs.n * 1.3))
-        t0 = time.perf_counter()
+        t0 = clock()
         det.rebuild(s2, st.pairs.margin)
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return float(np.median(times)), s2.pairs.n
 
 
 def detection_kernel_time(st, repeats: int, kernel: str = "2d") -> float:
-    """Median time of the detection kernels alone (binning + candidate pairs into preallocated arrays);
-    kernel: 2d (the default), parallel (2D, numba prange) or generic (any d)."""
+    """Median time (CPU; wall for the parallel kernel) of the detection kernels alone (binning + candidate pairs
+    into preallocated arrays); kernel: 2d (the 2D default), parallel (2D, numba prange) or generic (any d, the 3D
+    default)."""
     from cdsim.cell import perpendicular_widths
     from cdsim.core.broadphase import (
         bin_particles,
@@ -264,6 +428,9 @@ def detection_kernel_time(st, repeats: int, kernel: str = "2d") -> float:
         neighbour_offsets,
     )
 
+    d = st.dim
+    if kernel != "generic" and d != 2:
+        raise ValueError(f"detection kernel {kernel!r} is 2D only")
     margin = st.pairs.margin
     cutoff = 2.0 * float(st.radius.max()) + margin
     nbins = np.maximum(1, np.floor(perpendicular_widths(st.h) / cutoff)).astype(np.int64)
@@ -271,12 +438,13 @@ def detection_kernel_time(st, repeats: int, kernel: str = "2d") -> float:
     order = np.zeros(st.n, np.int64)
     bin_start = np.zeros(int(np.prod(nbins)) + 1, np.int64)
     cap = int(st.pairs.n * 1.5) + 16
-    pi, pj, sh = np.zeros(cap, np.int32), np.zeros(cap, np.int32), np.zeros((cap, 2), np.int32)
+    pi, pj, sh = np.zeros(cap, np.int32), np.zeros(cap, np.int32), np.zeros((cap, d), np.int32)
     counts = np.zeros(st.n + 1, np.int64)
-    offsets = neighbour_offsets(2)
+    offsets = neighbour_offsets(d)
+    clock = cpu_time_of(2 if kernel == "parallel" else 1)
     ts = []
     for _ in range(repeats + 1):
-        t0 = time.perf_counter()
+        t0 = clock()
         bin_particles(st.s, nbins, bin_of, bin_start, order)
         if kernel == "parallel":
             candidate_pairs_parallel_2d(st.s, st.radius, st.h, nbins, margin, bin_of, bin_start, order, counts,
@@ -285,7 +453,7 @@ def detection_kernel_time(st, repeats: int, kernel: str = "2d") -> float:
             candidate_pairs(st.s, st.radius, st.h, nbins, offsets, margin, bin_of, bin_start, order, pi, pj, sh)
         else:
             candidate_pairs_2d(st.s, st.radius, st.h, nbins, margin, bin_of, bin_start, order, pi, pj, sh)
-        ts.append(time.perf_counter() - t0)
+        ts.append(clock() - t0)
     return float(np.median(ts[1:]))
 
 
@@ -295,7 +463,7 @@ def peak_memory(case, st) -> tuple[float, float]:
     state_bytes = sum(getattr(s2, k).nbytes for k in ("s", "v", "w", "radius", "mass", "inertia", "ids", "image",
                                                        "disp"))
     p = s2.pairs
-    state_bytes += p.pi.nbytes + p.pj.nbytes + p.shift.nbytes + p.Pn.nbytes + p.Pt.nbytes
+    state_bytes += p.pi.nbytes + p.pj.nbytes + p.shift.nbytes + p.P.nbytes + p.tangent.nbytes
     tracemalloc.start()
     stp = make_stepper(case, s2, 1)
     stp.step(s2)
@@ -306,113 +474,180 @@ def peak_memory(case, st) -> tuple[float, float]:
 
 
 # --------------------------------------------------------------------------- captured contact problems
+def _rows(C, n: int):
+    """A copy of the first n rows of every array of a Contacts (J stays (1, d, d) when the cell is off)."""
+    cap = C.capacity
+    return type(C)(*(a[:n].copy() if a.shape[0] == cap else a.copy() for a in C))
+
+
+def _cell_copy(cell):
+    from cdsim.state import CellBody
+
+    return CellBody(cell.hdot.copy(), cell.hdot_raw.copy(), cell.bound.copy(), cell.comps.copy(), cell.mask.copy(),
+                    float(cell.inv_mh))
+
+
 @dataclass
 class Problem:
-    """One step's contact problem, as the solver saw it (copies), after the warm start was applied."""
+    """One step's contact problem, as the solve phase saw it (copies), after the warm start was applied."""
 
     n: int
-    arrays: dict      # ci, cj, nx, ny, dsx, dsy, rci, rcj, wn, wt, cn, ct (n,)
-    Pn0: np.ndarray   # warm start
-    Pt0: np.ndarray
-    v0: np.ndarray    # velocities with the warm start applied
-    w0: np.ndarray
+    C: Any             # Contacts with n rows; C.P is the warm start
+    v0: np.ndarray     # velocities with the warm start applied
+    w0: np.ndarray     # (N, 3)
     v_free: np.ndarray
     w_free: np.ndarray
     inv_m: np.ndarray
     inv_I: np.ndarray  # noqa: N815
-    hdot: np.ndarray
-    s: np.ndarray
+    cell: Any          # CellBody at the start of the solve
+    s: np.ndarray      # reduced positions (strip blocks)
     mu: float
     tol: float
+
+    @property
+    def dim(self) -> int:
+        return self.v0.shape[1]
+
+    @property
+    def hdot(self) -> np.ndarray:
+        return self.cell.hdot
+
+    @property
+    def P0(self) -> np.ndarray:  # noqa: N802
+        """(n, d) the warm start [P_n, P_t1(, P_t2)]."""
+        return self.C.P
+
+
+class CapturePhases(Backend):
+    """Forwards every phase to ``base`` and keeps a :class:`Problem` of every ``every``-th solve in ``problems``:
+    the grains' free velocities (as the warm-start phase received them), the reduced positions (narrow
+    phase) and, at the solve, the Contacts rows, velocities and cell."""
+
+    def __init__(self, every: int = 1, base=None):
+        super().__init__(base)
+        self.every = int(every)
+        self.problems: list[Problem] = []
+        self.count = 0
+        self._s = None
+        self._free = None
+
+    def narrow_phase(self, pairs, C, s, *args, **kwargs):
+        self._s = s
+        return self.base.narrow_phase(pairs, C, s, *args, **kwargs)
+
+    def warm_start(self, n, C, v, w, *args, **kwargs):
+        self._free = (v.copy(), w.copy())
+        return self.base.warm_start(n, C, v, w, *args, **kwargs)
+
+    def solve(self, n, C, v, w, inv_m, inv_I, cell, mu, tol, *args, **kwargs):
+        if self.count % self.every == 0:
+            self.problems.append(Problem(int(n), _rows(C, n), v.copy(), w.copy(), self._free[0], self._free[1],
+                                         inv_m.copy(), inv_I.copy(), _cell_copy(cell), self._s.copy(), float(mu),
+                                         float(tol)))
+        self.count += 1
+        return self.base.solve(n, C, v, w, inv_m, inv_I, cell, mu, tol, *args, **kwargs)
 
 
 def capture_problems(case, st, nsteps: int, every: int = 1) -> list[Problem]:
     """Step a copy of st under the shear controls and keep the contact problem of every ``every``-th step."""
     st = clone(st)
-    stp = make_stepper(case, st, 1)
-    out = []
-    orig = stp._solve
-    count = [0]
-
-    def spy(st_, n_act, hdot, hdot_raw, hbound, cell_on, inv_mh):
-        if count[0] % every == 0:
-            names = ("ci", "cj", "nx", "ny", "dsx", "dsy", "rci", "rcj", "wn", "wt", "cn", "ct")
-            arrays = {k: getattr(stp, k)[:n_act].copy() for k in names}
-            out.append(Problem(n_act, arrays, stp.Pn[:n_act].copy(), stp.Pt[:n_act].copy(), st_.v.copy(),
-                               st_.w.copy(), stp.v_free.copy(), stp.w_free.copy(), stp.inv_mass.copy(),
-                               stp.inv_inertia.copy(), hdot.copy(), st_.s.copy(), stp.mu, stp.tol))
-        count[0] += 1
-        return orig(st_, n_act, hdot, hdot_raw, hbound, cell_on, inv_mh)
-
-    stp._solve = spy
+    cap = CapturePhases(every)
+    stp = make_stepper(case, st, 1, backend=cap)
     for _ in range(nsteps):
         stp.step(st)
-    return out
+    return cap.problems
+
+
+def _all_components(dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """(comps (ns, 2), mask (d, d)) of every upper-triangle component of the cell."""
+    comps = np.array([(a, b) for a in range(dim) for b in range(a, dim)], np.int64)
+    return comps, np.triu(np.ones((dim, dim)))
 
 
 class Work:
-    """Mutable copies of a problem for one solve."""
+    """Mutable copies of a problem for one solve: C (its P the warm start), v, w, cell."""
 
-    def __init__(self, pb: Problem, mu: float | None = None):
+    def __init__(self, pb: Problem, mu: float | None = None, cell_on: bool = False, cell_off: bool = False):
+        from cdsim.state import CellBody
+
         self.pb = pb
-        self.a = pb.arrays
-        self.Pn = pb.Pn0.copy()
-        self.Pt = pb.Pt0.copy()
+        self.C = pb.C._replace(P=pb.C.P.copy())
         self.v = pb.v0.copy()
         self.w = pb.w0.copy()
         self.mu = pb.mu if mu is None else mu
-        self.hdot = pb.hdot.copy()
-        self.hdot_raw = pb.hdot.copy()
-        self.hbound = np.full((2, 2), np.inf)
-        self.z = np.zeros(1)
+        c = pb.cell
+        if cell_on and c.comps.shape[0] == 0:
+            # a null cell: every component a body of the sweep, infinite mass (inv_mh = 0), no rate bound, zero
+            # Jacobians: the cell branch of the sweep runs and changes nothing
+            d = pb.dim
+            comps, mask = _all_components(d)
+            self.C = self.C._replace(J=np.zeros((pb.n, d, d)))
+            c = CellBody(c.hdot, c.hdot_raw, np.full((d, d), np.inf), comps, mask, 0.0)
+        elif cell_off and c.comps.shape[0] > 0:
+            # the cell body taken out of the sweep (its rate frozen at the start-of-solve value): another
+            # problem, measured for the cost per update of the cell branch only
+            d = pb.dim
+            c = CellBody(c.hdot, c.hdot_raw, c.bound, np.zeros((0, 2), np.int64), np.zeros((d, d)), 0.0)
+        self.cell = _cell_copy(c)
 
-    def common(self):
-        a = self.a
-        return (a["ci"], a["cj"], a["nx"], a["ny"], a["dsx"], a["dsy"], a["rci"], a["rcj"], a["wn"], a["wt"],
-                a["cn"], a["ct"], self.Pn, self.Pt, self.mu, self.v, self.w, self.pb.inv_m, self.pb.inv_I)
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802
+        return self.C.P
+
+    @property
+    def hdot(self) -> np.ndarray:
+        return self.cell.hdot
+
+    def r(self) -> np.ndarray:
+        """The impulses as the r of cdsim/export_fc.py: contact blocks [P_n, P_t1(, P_t2)]."""
+        return self.C.P.ravel().copy()
 
     def residual(self) -> float:
-        """rms natural-map residual (velocity units) / rms of q's normal part: a scale-free number."""
-        from cdsim.core import cd2d
+        """rms natural-map residual (velocity units, contact.natural_residual), per contact."""
+        from cdsim.core.contact import DIM, natural_residual
 
-        a = self.a
-        r2 = cd2d.natural_residual_2d(self.pb.n, a["ci"], a["cj"], a["nx"], a["ny"], a["dsx"], a["dsy"], a["rci"],
-                                      a["rcj"], a["cn"], a["ct"], self.Pn, self.Pt, self.mu, self.v, self.w,
-                                      self.hdot)
+        r2 = natural_residual(DIM[self.v.shape[1]], self.pb.n, self.C, self.mu, self.v, self.w, self.cell.hdot)
         return math.sqrt(r2 / max(1, self.pb.n))
+
+
+#: the solve variants of solve_variant (see there)
+VARIANTS = ("forward", "general", "reference", "cell_on", "cell_off", "symmetric", "shuffled", "identity_perm",
+            "blocks")
 
 
 def solve_variant(pb: Problem, variant: str, tol: float, max_it: int, min_it: int = 1, mu=None,
                   relax: float = 1.0, threads: int = 2):
-    """Solve a copy of pb with a variant and the stopping rule of cdsim at tolerance tol.
-    Returns (iterations, seconds, Work). Variants: forward, symmetric, shuffled, identity_perm, blocks,
-    general (the frictional sweep even if mu = 0), cell_on (the cell branch executed with a null cell)."""
-    from cdsim.core import cd2d
+    """Solve a copy of pb with a variant and the stopping rule of cdsim at tolerance tol, through the CPU
+    backend's solve (cdsim/phases.py). Returns (iterations, seconds (CPU time; wall time for blocks), Work).
+    Every variant runs the normal-only sweep when mu = 0, as the Stepper does, except ``general``.
+    Variants: forward (the default: d-specialised sweep in the contact order), general (the frictional sweep
+    even if mu = 0), reference (the generic reference sweep contact.sweep_reference, kernel 0), cell_on (the
+    cell branch executed with a null cell, when the scene has none), cell_off (the stress-controlled cell body
+    taken out of the sweep, when the scene has one: another problem, for the cost per update), symmetric
+    (forward / backward), shuffled (a random contact order), identity_perm (the contact order through the index
+    array), blocks (the strip-parallel sweep on
+    ``threads`` threads, strip ordering included in the time; refused with a stress-controlled cell, which
+    couples the strips)."""
+    from cdsim import phases
+    from cdsim.core.sweep import strip_blocks
 
-    wk = Work(pb, mu)
+    if variant not in VARIANTS:
+        raise ValueError(variant)
+    wk = Work(pb, mu, cell_on=variant == "cell_on", cell_off=variant == "cell_off")
     n = pb.n
-    args = wk.common()
-    hd, hr, hb = wk.hdot, wk.hdot_raw, wk.hbound
-    z = wk.z
-    if variant in ("forward", "general"):
-        skip = variant == "forward" and wk.mu == 0.0
-        t0 = time.perf_counter()
-        it, conv, crit = cd2d.nlgs_solve_2d_auto(n, *args, hd, hr, hb, False, z, z, z, 0.0, relax, tol, min_it,
-                                                 max_it, False, skip)
-    elif variant == "cell_on":
-        Z = np.zeros(n)
-        t0 = time.perf_counter()
-        it, conv, crit = cd2d.nlgs_solve_2d(n, *args, hd, hr, hb, True, Z, Z, Z, 0.0, relax, tol, min_it, max_it,
-                                            False)
-    elif variant in ("symmetric", "shuffled", "identity_perm"):
-        if variant == "shuffled":
-            perm = np.random.default_rng(0).permutation(n).astype(np.int64)
-        else:
-            perm = np.arange(n, dtype=np.int64)
-        t0 = time.perf_counter()
-        it, conv, crit = cd2d.nlgs_solve_perm_2d(n, perm, variant == "symmetric", *args, hd, hr, hb, False, z, z,
-                                                 z, 0.0, relax, tol, min_it, max_it, False)
-    elif variant == "blocks":
+    if variant == "blocks" and wk.cell.comps.shape[0] > 0:
+        raise ValueError("blocks: the strip-parallel sweep is exact only without a stress-controlled cell")
+    tangential = wk.mu != 0.0 or variant == "general"
+    kw: dict = {}
+    if variant == "reference":
+        kw["kernel"] = 0
+    elif variant == "symmetric":
+        kw["symmetric"] = True
+    elif variant == "shuffled":
+        kw["order"] = np.random.default_rng(0).permutation(n).astype(np.int64)
+    elif variant == "identity_perm":
+        kw["order"] = np.arange(n, dtype=np.int64)
+    if variant == "blocks":
         import numba
 
         numba.set_num_threads(threads)
@@ -420,52 +655,43 @@ def solve_variant(pb: Problem, variant: str, tol: float, max_it: int, min_it: in
         bstart = np.zeros(threads + 2, np.int64)
         part = np.zeros((threads, 4))
         t0 = time.perf_counter()
-        cd2d.strip_blocks_2d(n, a_ci(pb), a_cj(pb), pb.s, threads, perm, bstart)
-        it, conv, crit = cd2d.nlgs_solve_blocks_2d(n, perm, bstart, threads, part, *args, hd, hr, hb, relax, tol,
-                                                   min_it, max_it, False)
+        strip_blocks(n, wk.C.i, wk.C.j, pb.s, threads, perm, bstart)
+        it, conv, crit = phases.solve(n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, min_it, max_it,
+                                      False, relax, tangential, order=perm, blocks=(bstart, threads, part))
+        t = time.perf_counter() - t0
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     else:
-        raise ValueError(variant)
-    return int(it), time.perf_counter() - t0, wk
-
-
-def a_ci(pb):
-    return pb.arrays["ci"]
-
-
-def a_cj(pb):
-    return pb.arrays["cj"]
+        t0 = time.process_time()
+        it, conv, crit = phases.solve(n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, min_it, max_it,
+                                      False, relax, tangential, **kw)
+        t = time.process_time() - t0
+    return int(it), t, wk
 
 
 def iterations_to_residual(pb: Problem, variant: str, target: float, max_it: int, mu=None, relax=1.0,
                            threads: int = 2):
     """Smallest iteration count k at which the variant's natural-map residual is <= target (k sweeps from
-    the same start, found by running one sweep at a time and checking). None if not reached."""
-    from cdsim.core import cd2d
+    the same start, found by running one sweep at a time and checking). None if not reached. Variants:
+    forward, general, symmetric, blocks (its serial equivalent: the strip order, bitwise the same iterates)."""
+    from cdsim import phases
+    from cdsim.core import sweep
+    from cdsim.core.contact import DIM
+    from cdsim.core.sweep import strip_blocks
 
     wk = Work(pb, mu)
     n = pb.n
-    args = wk.common()
-    z = wk.z
-    if variant in ("symmetric", "blocks"):
-        if variant == "blocks":
-            perm = np.zeros(n, np.int64)
-            cd2d.strip_blocks_2d(n, a_ci(pb), a_cj(pb), pb.s, threads, perm, np.zeros(threads + 2, np.int64))
-        else:
-            perm = np.arange(n, dtype=np.int64)
+    kernel = phases.SWEEP_KERNEL[pb.dim]
+    tangential = wk.mu != 0.0 or variant == "general"
+    perm = np.zeros(0, np.int64)
+    if variant == "blocks":
+        perm = np.zeros(n, np.int64)
+        strip_blocks(n, wk.C.i, wk.C.j, pb.s, threads, perm, np.zeros(threads + 2, np.int64))
+    args = (perm, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, relax, tangential)
     for k in range(1, max_it + 1):
-        if variant in ("forward", "general"):
-            cd2d.nlgs_sweep_2d(n, *args, wk.hdot, wk.hdot_raw, wk.hbound, False, z, z, z, 0.0, relax)
-        elif variant == "symmetric":
-            if k % 2 == 1:
-                cd2d.nlgs_sweep_perm_2d(0, n, 1, perm, *args, wk.hdot, wk.hdot_raw, wk.hbound, False, z, z, z, 0.0,
-                                        relax)
-            else:
-                cd2d.nlgs_sweep_perm_2d(n - 1, -1, -1, perm, *args, wk.hdot, wk.hdot_raw, wk.hbound, False, z, z, z,
-                                        0.0, relax)
+        if variant == "symmetric" and k % 2 == 0:
+            sweep.sweep(kernel, DIM[args[2].shape[1]], n - 1, -1, -1, *args)
         else:
-            cd2d.nlgs_sweep_perm_2d(0, n, 1, perm, *args, wk.hdot, wk.hdot_raw, wk.hbound, False, z, z, z, 0.0,
-                                    relax)
+            sweep.sweep(kernel, DIM[args[2].shape[1]], 0, n, 1, *args)
         if wk.residual() <= target:
             return k
     return None
@@ -483,31 +709,31 @@ def time_fixed_iterations(pb: Problem, variant: str, iters: int, relax=1.0, thre
 # --------------------------------------------------------------------------- JIT compile time
 _PROBE = r"""
 import time, sys
-t0 = time.perf_counter()
+t0 = time.process_time()
 from cdsim.bench_speed import _jit_probe
-_jit_probe()
-t1 = time.perf_counter()
-_jit_probe()
-t2 = time.perf_counter()
+_jit_probe(int(sys.argv[1]))
+t1 = time.process_time()
+_jit_probe(int(sys.argv[1]))
+t2 = time.process_time()
 print((t1 - t0) - (t2 - t1))
 """
 
 
-def _jit_probe():
+def _jit_probe(dim: int = 2):
     """A tiny shear run through every default kernel (generation, detection, narrow phase, solve, report)."""
     from cdsim.config import case_from_dict
     from cdsim.initial import initial_state
 
-    case = case_from_dict(case_dict(60, 0.5, 3, [iso_stage(), shear_stage()]))
+    case = case_from_dict(case_dict(60, 0.5, 3, [iso_stage(dim), shear_stage(dim)], dim=dim))
     st = initial_state(case)
     stp = make_stepper(case, st, 1)
     for _ in range(3):
         stp.step(st)
 
 
-def jit_times(cache_dir: Path) -> tuple[float, float]:
+def jit_times(cache_dir: Path, dim: int = 2) -> tuple[float, float]:
     """(cold, cached) seconds of compilation: a fresh NUMBA_CACHE_DIR in a subprocess, then the same again.
-    Each is the first-call time minus the time of a second identical call (import time included)."""
+    Each is the first-call CPU time minus the CPU time of a second identical call (import time included)."""
     import shutil
 
     shutil.rmtree(cache_dir, ignore_errors=True)   # cold: a cache folder that has never been filled
@@ -515,7 +741,8 @@ def jit_times(cache_dir: Path) -> tuple[float, float]:
     env = dict(os.environ, NUMBA_CACHE_DIR=str(cache_dir), CDSIM_NUMBA_CACHE="1")
     out = []
     for _ in range(2):
-        r = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=900)
+        r = subprocess.run([sys.executable, "-c", _PROBE, str(dim)], env=env, capture_output=True, text=True,
+                           timeout=900)
         if r.returncode != 0:
             raise RuntimeError(r.stderr[-2000:])
         out.append(float(r.stdout.strip().splitlines()[-1]))
@@ -554,46 +781,67 @@ def fit_exponent(ns, ys) -> float:
 
 
 # --------------------------------------------------------------------------- main
-def _settings(quick: bool, n: int) -> dict:
+def _settings(quick: bool, n: int, dim: int = 2) -> dict:
     """prep = (compression steps, shear steps) of the preparation: the same in quick and full runs, so that
-    they share the cached packings."""
-    prep = (300, 200) if n <= 10000 else (0, 0)
+    they share the cached packings (PREP overrides it; a tiled size has none of its own)."""
+    prep = PREP.get((dim, n), (300, 200) if (dim, n) not in TILED else (0, 0))
+    big = n > 10000
     if quick:
-        return dict(prep=prep, steps=10 if n <= 10000 else 3, repeats=3 if n <= 10000 else 2, threads_steps=3)
-    return dict(prep=prep, steps=30 if n <= 10000 else 4, repeats=5 if n <= 10000 else 3,
-                threads_steps=8 if n <= 10000 else 3)
+        return dict(prep=prep, steps=3 if big else 10, repeats=2 if big else 3, threads_steps=3)
+    return dict(prep=prep, steps=4 if big else 30, repeats=3 if big else 5, threads_steps=3 if big else 8)
+
+
+def preparation_note(dim: int, n: int) -> str:
+    """How the packing of (dim, n) was made, for the report."""
+    if (dim, n) in TILED:
+        base, reps, n_more = TILED[(dim, n)]
+        return f"tiled: the {base} packing x ({' x '.join(map(str, reps))}), sheared {n_more} steps"
+    c, s = PREP.get((dim, n), (300, 200))
+    return f"genuine: {c} compression + {s} shear steps"
 
 
 def main(quick: bool = False, out: str | Path = "runs/bench_speed", sizes=None, skip_jit: bool = False,
-         log=print) -> dict:
+         log=print, dim: int = 2) -> dict:
+    """The whole benchmark into the report folder ``out``; dim = 3 runs it on spheres (module doc: the 3D
+    scene shears at constant sigma_yy). In 3D the 2-thread paths are not measured (detection has no parallel
+    3D kernel, and the sweep stays serial with a stress-controlled cell: they would time the serial code), the
+    frictionless scene and the accelerators only up to FRICTIONLESS_MAX / ACCELERATORS_MAX grains and the
+    solve variants on captured problems up to VARIANTS_MAX grains (time)."""
+    from cdsim.state import grain_volume
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sizes = tuple(sizes or ((1000, 10000) if quick else SIZES))
     mach = machine()
     rows = []
     variants = []
+    nan = float("nan")
+    threads_on = dim == 2
     for n in sizes:
-        cfg = _settings(quick, n)
-        log(f"N={n}: preparing")
-        case, st = prepare(n, 0.5, 11, out / "packings", *cfg["prep"], log=log)
-        # the frictionless scene only up to 10^4 grains (its preparation is as long as the frictional one)
-        fric0 = n <= 10000
+        t_size = time.perf_counter()
+        cfg = _settings(quick, n, dim)
+        log(f"N={n}: preparing ({preparation_note(dim, n)})")
+        case, st = prepare(n, 0.5, 11, out / "packings", *cfg["prep"], log=log, dim=dim)
+        fric0 = n <= FRICTIONLESS_MAX[dim]
         if fric0:
-            case_f, st_f = prepare(n, 0.0, 11, out / "packings", *cfg["prep"], log=log)
+            case_f, st_f = prepare(n, 0.0, 11, out / "packings", *cfg["prep"], log=log, dim=dim)
+        log(f"  measuring N={n}")
         # warm the kernels (also the variants) on this size
         run_steps(case, st, 1)
-        run_steps(case, st, 1, threads=2)
+        if threads_on:
+            run_steps(case, st, 1, threads=2)
         if fric0:
             run_steps(case_f, st_f, 1)
-            run_steps(case_f, st_f, 1, skip_tangential=False)
+            run_steps(case_f, st_f, 1, tangential=True)
         # interleaved repeats: serial default, 2 threads; frictionless with/without the normal-only sweep
         res = {"serial": [], "threads2": [], "frictionless": [], "frictionless_general": []}
         for _ in range(cfg["repeats"]):
             res["serial"].append(run_steps(case, st, cfg["steps"])[0])
-            res["threads2"].append(run_steps(case, st, cfg["threads_steps"], threads=2)[0])
+            if threads_on:
+                res["threads2"].append(run_steps(case, st, cfg["threads_steps"], threads=2)[0])
             if fric0:
                 res["frictionless"].append(run_steps(case_f, st_f, cfg["steps"])[0])
-                res["frictionless_general"].append(run_steps(case_f, st_f, cfg["steps"], skip_tangential=False)[0])
+                res["frictionless_general"].append(run_steps(case_f, st_f, cfg["steps"], tangential=True)[0])
 
         def med(key, field, per=None, res=res):
             if not res[key]:
@@ -610,25 +858,34 @@ def main(quick: bool = False, out: str | Path = "runs/bench_speed", sizes=None, 
         upd = lambda r: r["iters"] * r["n_active"]  # noqa: E731
         recs0 = res["serial"][0]
         nrep = max(cfg["repeats"], 7 if n <= 10000 else 3)
-        t_rebuild, npairs = rebuild_time(st, 1, "2d", nrep)
-        t_rebuild_gen, _ = rebuild_time(st, 1, "generic", nrep)
-        t_rebuild_par, _ = rebuild_time(st, 2, None, nrep)
-        t_kernel = detection_kernel_time(st, nrep)
-        t_kernel_par = detection_kernel_time(st, nrep, "parallel")
+        default_kernel = "2d" if dim == 2 else "generic"
+        t_rebuild, npairs = rebuild_time(st, 1, default_kernel, nrep)
+        t_rebuild_gen = rebuild_time(st, 1, "generic", nrep)[0] if dim == 2 else t_rebuild
+        t_rebuild_par = rebuild_time(st, 2, None, nrep)[0] if threads_on else nan
         t_kernel_gen = detection_kernel_time(st, nrep, "generic")
+        t_kernel = detection_kernel_time(st, nrep) if dim == 2 else t_kernel_gen
+        t_kernel_par = detection_kernel_time(st, nrep, "parallel") if threads_on else nan
         peak, state_bytes = peak_memory(case, st)
         steps_per_strain = 1.0 / (RATE * DT)
+        phase_ms = {f"phase_ms_{k}": 1e3 * med("serial", f"phase_{k}") for k in (*PHASES, "detect")}
+        phase_ms["phase_ms_other"] = 1e3 * med("serial", "cpu") - sum(phase_ms.values())
         row = dict(
             N=n,
-            phi=round(float(np.pi * (st.radius ** 2).sum() / abs(np.linalg.det(st.h))), 4),
+            prepared=preparation_note(dim, n),
+            phi=round(float(grain_volume(st.radius, dim).sum() / abs(np.linalg.det(st.h))), 4),
             contacts_active=int(np.median([r["n_active"] for r in recs0])),
             Z=round(2 * float(np.median([r["n_contacts"] for r in recs0])) / n, 3),
             iters_per_step=float(np.mean([r["iters"] for recs in res["serial"] for r in recs])),
             updates_per_s=1.0 / med("serial", "solve", per=upd),
             ns_per_update=1e9 * med("serial", "solve", per=upd),
-            s_per_step=med("serial", "wall"),
-            s_per_strain=med("serial", "wall") * steps_per_strain,
-            solve_frac=med("serial", "solve") / med("serial", "wall"),
+            s_per_step=med("serial", "cpu"),
+            s_per_strain=med("serial", "cpu") * steps_per_strain,
+            s_per_step_wall=med("serial", "wall"),
+            cpu_share=med("serial", "cpu") / med("serial", "wall"),
+            ns_per_update_wall=1e9 * med("serial", "solve_wall", per=upd),
+            solve_frac=med("serial", "solve") / med("serial", "cpu"),
+            detect_frac=med("serial", "detect") / med("serial", "cpu"),
+            narrow_frac=med("serial", "narrow") / med("serial", "cpu"),
             narrow_us_per_particle=1e6 * med("serial", "narrow") / n,
             rest_us_per_particle=1e6 * med("serial", "rest") / n,
             rebuild_us_per_particle=1e6 * t_rebuild / n,
@@ -643,37 +900,44 @@ def main(quick: bool = False, out: str | Path = "runs/bench_speed", sizes=None, 
             state_bytes_per_particle=state_bytes / n,
             s_per_step_2threads=med("threads2", "wall"),
             speedup_2threads_step=med("serial", "wall") / med("threads2", "wall"),
-            speedup_2threads_solve=med("serial", "solve", per=upd) / med("threads2", "solve", per=upd),
-            iters_2threads=float(np.mean([r["iters"] for recs in res["threads2"] for r in recs])),
-            frictionless_s_per_step=med("frictionless", "wall"),
+            speedup_2threads_solve=med("serial", "solve_wall", per=upd) / med("threads2", "solve_wall", per=upd),
+            iters_2threads=float(np.mean([r["iters"] for recs in res["threads2"] for r in recs]))
+            if res["threads2"] else nan,
+            frictionless_s_per_step=med("frictionless", "cpu"),
             frictionless_ns_per_update=1e9 * med("frictionless", "solve", per=upd),
             frictionless_general_ns_per_update=1e9 * med("frictionless_general", "solve", per=upd),
+            frictionless_iters_per_step=float(np.mean([r["iters"] for recs in res["frictionless"] for r in recs]))
+            if res["frictionless"] else nan,
             residual_median=float(np.median([r["residual"] for r in recs0])),
+            **phase_ms,
         )
-        # cell branch and contact order, on captured problems (same problems for every variant)
-        pbs = capture_problems(case, st, 3 if n <= 10000 else 2)
-        t_plain, t_cell, t_shuf, t_ident = [], [], [], []
-        for _ in range(cfg["repeats"]):
-            for pb in pbs:
-                it, t, _ = solve_variant(pb, "forward", pb.tol, 5000)
-                t_plain.append(t / (it * pb.n))
-                it, t, _ = solve_variant(pb, "cell_on", pb.tol, 5000)
-                t_cell.append(t / (it * pb.n))
-                it, t, _ = solve_variant(pb, "identity_perm", pb.tol, 5000)
-                t_ident.append(t / (it * pb.n))
-                it, t, _ = solve_variant(pb, "shuffled", pb.tol, 5000)
-                t_shuf.append(t / (it * pb.n))
-        row.update(locality(case, st, cfg["repeats"]))
-        row.update(cell_branch_ns_per_update=1e9 * float(np.median(t_cell)),
-                   plain_ns_per_update=1e9 * float(np.median(t_plain)),
-                   perm_identity_ns_per_update=1e9 * float(np.median(t_ident)),
-                   shuffled_ns_per_update=1e9 * float(np.median(t_shuf)))
+        log(f"  N={n}: {row['s_per_step']:.3g} s/step, {row['iters_per_step']:.0f} iterations/step, "
+            f"{row['ns_per_update']:.1f} ns/update ({time.perf_counter() - t_size:.0f} s so far)")
+        # cell branch and contact order, on captured problems (same problems for every variant). 2D: the scene
+        # has no cell body, the cell branch runs with a null cell; 3D: the scene has one (sigma_yy), taken out
+        if n <= VARIANTS_MAX[dim]:
+            pbs = capture_problems(case, st, 3 if n <= 10000 else 2)
+            cell_variant = "cell_on" if dim == 2 else "cell_off"
+            t = {k: [] for k in ("forward", "reference", cell_variant, "identity_perm", "shuffled")}
+            for _ in range(cfg["repeats"]):
+                for pb in pbs:
+                    for k in t:
+                        it, dt_, _ = solve_variant(pb, k, pb.tol, 5000)
+                        t[k].append(dt_ / (it * pb.n))
+            ns = {k: 1e9 * float(np.median(v)) for k, v in t.items()}
+            row.update(locality(case, st, cfg["repeats"]))
+            row.update(cell_branch_ns_per_update=ns["cell_on"] if dim == 2 else ns["forward"],
+                       plain_ns_per_update=ns["forward"] if dim == 2 else ns["cell_off"],
+                       reference_sweep_ns_per_update=ns["reference"],
+                       perm_identity_ns_per_update=ns["identity_perm"],
+                       shuffled_ns_per_update=ns["shuffled"])
         rows.append(row)
         log("  " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}))
-        if fric0:
+        if fric0 and n <= ACCELERATORS_MAX[dim]:
             variants += accelerators(n, case, st, case_f, st_f, quick, log)
+        log(f"  N={n} done in {time.perf_counter() - t_size:.0f} s")
     # Python-level overhead: a tiny system, where kernels cost ~ microseconds
-    overhead = python_overhead()
+    overhead = python_overhead(dim=dim)
     exps = {
         "per_iteration_vs_N": fit_exponent([r["N"] for r in rows], [r["ns_per_update"] * r["contacts_active"]
                                                                     for r in rows]),
@@ -683,29 +947,33 @@ def main(quick: bool = False, out: str | Path = "runs/bench_speed", sizes=None, 
                                                                         for r in rows]),
         "narrow_phase_vs_N": fit_exponent([r["N"] for r in rows], [r["narrow_us_per_particle"] * r["N"]
                                                                    for r in rows]),
+        "step_vs_N": fit_exponent([r["N"] for r in rows], [r["s_per_step"] for r in rows]),
     }
-    jit = (None, None) if skip_jit else jit_times(out / "numba_cache_cold")
+    jit = (None, None) if skip_jit else jit_times(out / "numba_cache_cold", dim)
     result = dict(machine=mach, rows=rows, variants=variants, exponents=exps, python_overhead_s=overhead,
-                  jit_cold_s=jit[0], jit_cached_s=jit[1], quick=quick)
+                  jit_cold_s=jit[0], jit_cached_s=jit[1], quick=quick, dim=dim)
     write_report(out, result)
     return result
 
 
-def python_overhead(n: int = 16, steps: int = 200) -> float:
-    """Median wall time of a step of 16 grains (kernels ~ us): the fixed Python cost of a step."""
+def python_overhead(n: int = 16, steps: int = 200, dim: int = 2) -> float:
+    """Median CPU time of a step of 16 grains (kernels ~ us): the fixed Python cost of a step. The shear is
+    strain-controlled in both dimensions (a 16-sphere gas under sigma_yy would shrink below two diameters)."""
     from cdsim.config import case_from_dict
     from cdsim.initial import initial_state
 
-    d = case_dict(n, 0.5, 5, [iso_stage(), shear_stage()])
-    d["cell"] = {"packing_fraction": 0.5}
+    shear = {"name": "shear", "until": {"steps": 1},
+             "control": {c: {"strain_rate": RATE if c == "xy" else 0.0} for c in _components(dim)}}
+    d = case_dict(n, 0.5, 5, [iso_stage(dim), shear], dim=dim)
+    d["cell"] = {"packing_fraction": 0.5 if dim == 2 else 0.2}
     case = case_from_dict(d)
     st = initial_state(case)
     stp = make_stepper(case, st, 1)
     ts = []
     for _ in range(steps):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         stp.step(st)
-        ts.append(time.perf_counter() - t0)
+        ts.append(time.process_time() - t0)
     return float(np.median(ts[10:]))
 
 
@@ -721,14 +989,17 @@ def accelerators(n, case, st, case_f, st_f, quick, log) -> list[dict]:
             for name, variant, relax in (("NLGS", "forward", 1.0), ("SOR 1.2", "forward", 1.2),
                                          ("SOR 1.5", "forward", 1.5), ("symmetric GS", "symmetric", 1.0),
                                          ("block-parallel (2 threads)", "blocks", 1.0)):
+                if variant == "blocks" and pb.cell.comps.shape[0] > 0:
+                    continue   # exact only without a stress-controlled cell (solve_variant)
                 its = iterations_to_residual(pb, variant, target, 20000, relax=relax)
                 t = time_fixed_iterations(pb, variant, its, relax=relax) if its else float("nan")
                 out.append(dict(N=n, scene=label, problem=k, contacts=pb.n, variant=name,
                                 iterations=its if its else -1, time_s=t, target_residual=target,
                                 default_rule_iterations=it0))
+        mine = [x for x in out if x["scene"] == label]
+        names = list(dict.fromkeys(x["variant"] for x in mine))
         log(f"  accelerators N={n} {label}: " + ", ".join(
-            f"{v['variant']}: {np.median([x['iterations'] for x in out if x['variant'] == v['variant'] and x['scene'] == label and x['N'] == n]):.0f} it"  # noqa: E501
-            for v in out[-5:]))
+            f"{name}: {np.median([x['iterations'] for x in mine if x['variant'] == name]):.0f} it" for name in names))
     return out
 
 
@@ -737,7 +1008,8 @@ MAIN_COLS = [
     ("N", "N", "{:d}"), ("phi", "φ", "{:.3f}"), ("Z", "Z", "{:.2f}"), ("contacts_active", "solver contacts", "{:d}"),
     ("iters_per_step", "iterations/step", "{:.1f}"), ("updates_per_s", "contact updates/s", "{:.3g}"),
     ("ns_per_update", "ns/update", "{:.1f}"), ("s_per_step", "s/step", "{:.3g}"),
-    ("s_per_strain", "s/unit strain", "{:.3g}"), ("solve_frac", "solve share", "{:.2f}"),
+    ("s_per_strain", "s/unit strain", "{:.3g}"), ("s_per_step_wall", "wall s/step", "{:.3g}"),
+    ("cpu_share", "CPU / wall", "{:.2f}"), ("solve_frac", "solve share", "{:.2f}"),
     ("rebuild_us_per_particle", "rebuild µs/particle", "{:.3f}"),
     ("detect_kernel_us_per_particle", "of which kernels µs/particle", "{:.3f}"),
     ("rebuilds_per_step", "rebuilds/step", "{:.3f}"),
@@ -750,6 +1022,7 @@ MODEL_COLS = [
     ("frictionless_ns_per_update", "μ=0, normal-only sweep ns/update", "{:.1f}"),
     ("frictionless_general_ns_per_update", "μ=0, full sweep ns/update", "{:.1f}"),
     ("plain_ns_per_update", "strain-controlled (no cell) ns/update", "{:.1f}"),
+    ("reference_sweep_ns_per_update", "generic reference sweep (kernel 0) ns/update", "{:.1f}"),
     ("cell_branch_ns_per_update", "cell branch on ns/update", "{:.1f}"),
     ("detect_kernel_us_per_particle", "detection 2D kernel µs/particle", "{:.3f}"),
     ("detect_kernel_generic_us_per_particle", "detection d-generic kernel µs/particle", "{:.3f}"),
@@ -758,6 +1031,34 @@ MODEL_COLS = [
     ("generator_order_ns_per_update", "grains in generator order ns/update", "{:.1f}"),
     ("bin_order_ns_per_update", "grains renumbered by bin ns/update", "{:.1f}"),
 ]
+#: the same columns for 3D: no d = 2 detection kernel; the scene has a cell body (sigma_yy)
+MODEL_COLS_3D = [
+    ("N", "N", "{:d}"),
+    ("frictionless_ns_per_update", "μ=0, normal-only sweep ns/update", "{:.1f}"),
+    ("frictionless_general_ns_per_update", "μ=0, full sweep ns/update", "{:.1f}"),
+    ("frictionless_iters_per_step", "μ=0 iterations/step", "{:.0f}"),
+    ("plain_ns_per_update", "cell body taken out ns/update", "{:.1f}"),
+    ("cell_branch_ns_per_update", "with the cell body (default) ns/update", "{:.1f}"),
+    ("reference_sweep_ns_per_update", "generic reference sweep (kernel 0) ns/update", "{:.1f}"),
+    ("perm_identity_ns_per_update", "contact order via index ns/update", "{:.1f}"),
+    ("shuffled_ns_per_update", "shuffled order ns/update", "{:.1f}"),
+    ("generator_order_ns_per_update", "grains in generator order ns/update", "{:.1f}"),
+    ("bin_order_ns_per_update", "grains renumbered by bin ns/update", "{:.1f}"),
+]
+#: wall time per step of every timed phase (TimedPhases), ms
+PHASE_COLS = [("N", "N", "{:d}"), ("s_per_step", "s/step", "{:.3g}"),
+              ("phase_ms_detect", "detection (rebuilds) ms", "{:.3g}"),
+              ("phase_ms_narrow_phase", "narrow phase ms", "{:.3g}"),
+              ("phase_ms_free_velocities", "free velocities ms", "{:.3g}"),
+              ("phase_ms_warm_start", "warm start ms", "{:.3g}"),
+              ("phase_ms_solve", "solve ms", "{:.4g}"),
+              ("phase_ms_contact_report", "report ms", "{:.3g}"),
+              ("phase_ms_store_warm_start", "store warm start ms", "{:.3g}"),
+              ("phase_ms_integrate_positions", "positions ms", "{:.3g}"),
+              ("phase_ms_kinetic", "kinetic sums ms", "{:.3g}"),
+              ("phase_ms_other", "rest (Python, drift, remap, energy) ms", "{:.3g}"),
+              ("detect_frac", "detection share", "{:.3f}"), ("narrow_frac", "narrow + warm start share", "{:.3f}"),
+              ("solve_frac", "solve share", "{:.3f}")]
 PAR_COLS = [
     ("N", "N", "{:d}"), ("s_per_step", "1 thread s/step", "{:.3g}"),
     ("s_per_step_2threads", "2 threads s/step", "{:.3g}"), ("speedup_2threads_step", "step speed-up", "{:.2f}"),
@@ -820,17 +1121,22 @@ def write_report(out: Path, res: dict) -> None:
                 wr.writerow(r)
     (out / "speed.json").write_text(json.dumps(res, indent=1, default=float), encoding="utf-8")
     m = res["machine"]
+    dim = res.get("dim", 2)
+    scene = "strain-controlled" if dim == 2 else "σ_yy = 10⁴ Pa stress-controlled, xx, zz, xz, yz fixed"
     lines = ["# cdsim speed benchmark", "",
              f"Machine: {m.get('Model name', '?')}, {m.get('CPU(s)', m.get('cpus'))} CPUs, "
              f"L2 {m.get('L2 cache', '?')}, L3 {m.get('L3 cache', '?')}; {m['platform']}; Python {m['python']}, "
              f"numba {m['numba']}, numpy {m['numpy']}; load average at start {m.get('load_average_at_start')}.",
-             "", "Dense packings under quasi-static simple shear (strain-controlled, μ = 0.5, default tolerance), "
-             "medians of interleaved repeats.", "", _table(rows, MAIN_COLS), "",
+             "", f"Dense {dim}D packings under quasi-static simple shear ({scene}, μ = 0.5, "
+             "default tolerance), medians of interleaved repeats.", "", _table(rows, MAIN_COLS), "",
+             *[f"* N = {r['N']}: {r.get('prepared', '?')}" for r in rows], "",
              "Fitted exponents (cost ∝ N^α): " + ", ".join(f"{k} α = {v:.3f}" for k, v in res["exponents"].items()),
              "", f"Python-level cost of a step (16 grains): {1e6 * res['python_overhead_s']:.0f} µs.",
              f"JIT compile time: cold {res['jit_cold_s']} s, cached {res['jit_cached_s']} s.", "",
-             "## Model only what a scene needs", "", _table(rows, MODEL_COLS), "",
-             "## Two threads", "", _table(rows, PAR_COLS), ""]
+             "## Phases (wall time per step, TimedPhases)", "", _table(rows, PHASE_COLS), "",
+             "## Model only what a scene needs", "", _table(rows, MODEL_COLS if dim == 2 else MODEL_COLS_3D), ""]
+    if dim == 2:
+        lines += ["## Two threads", "", _table(rows, PAR_COLS), ""]
     if res["variants"]:
         summ = accelerator_summary(res["variants"])
         cols = [("N", "N", "{:d}"), ("scene", "scene", "{}"), ("variant", "variant", "{}"),
@@ -869,7 +1175,7 @@ def plot_scaling(out: Path, res: dict) -> None:
     ax.loglog(N, sweep[0] * N / N[0], "k:", lw=1, label="∝ N")
     ax.set_xlabel("N (grains)")
     ax.set_ylabel("wall time [s]")
-    ax.set_title("cdsim, dense 2D packing under shear")
+    ax.set_title(f"cdsim, dense {res.get('dim', 2)}D packing under shear")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "speed_scaling.png", dpi=120)

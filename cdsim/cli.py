@@ -124,7 +124,8 @@ def resume(run_dir: Path = typer.Argument(..., help="run folder with case.toml a
 
 
 @app.command()
-def init(scene: str = typer.Argument(..., help="demo | iso-compression | biaxial | simple-shear | mixed"),
+def init(scene: str = typer.Argument(..., help="demo | iso-compression | biaxial | simple-shear | mixed | "
+                                          "iso-compression-3d | triaxial-3d | simple-shear-3d | jamming-3d"),
          output: Path | None = typer.Option(None, "-o", "--output", help="file to write (default SCENE.toml)"),
          overwrite: bool = typer.Option(False, "--overwrite")):
     """Write a commented template case for a named scene."""
@@ -182,13 +183,16 @@ def analyze(run_dir: Path = typer.Argument(..., help="run folder"),
             snapshot: int = typer.Option(-1, "--snapshot", help="snapshot index, 0-based (negative: from the end; "
                                          "default -1 = last)"),
             out: Path | None = typer.Option(None, "--out", help="folder for the results (default RUN/analysis)"),
+            min_contacts: int | None = typer.Option(None, "--min-contacts", min=1,
+                                                    help="rattler rule: fewer force-bearing contacts than this "
+                                                         "(iteratively); default d + 1 if frictionless, else 2"),
             json_out: bool = typer.Option(False, "--json", help="print the results as JSON")):
     """Fabric, coordination without rattlers, force distribution, orientations and velocity map of a snapshot."""
     from cdsim.post.analyze import analyze_run, format_analysis
     from cdsim.post.runfolder import NotARunError, json_clean
 
     try:
-        res = analyze_run(run_dir, snapshot, out)
+        res = analyze_run(run_dir, snapshot, out, min_contacts=min_contacts)
     except (NotARunError, FileNotFoundError, IndexError, KeyError, ValueError, ImportError) as e:
         _fail_input([("", str(e).strip("'\""))])
     typer.echo(json.dumps(json_clean(res), indent=2) if json_out else format_analysis(res))
@@ -256,7 +260,8 @@ def bench_accuracy(quick: bool = typer.Option(False, "--quick", help="CI sizes (
 def bench_speed(quick: bool = typer.Option(False, "--quick", help="N = 10^3 and 10^4 only, fewer steps (minutes)"),
                 out: Path | None = typer.Option(None, "--out", help="report folder"),
                 sizes: list[int] | None = typer.Option(None, "--sizes", help="grain counts (repeatable)"),
-                skip_jit: bool = typer.Option(False, "--skip-jit", help="do not measure the JIT compile times")):
+                skip_jit: bool = typer.Option(False, "--skip-jit", help="do not measure the JIT compile times"),
+                dimension: int = typer.Option(2, "--dimension", help="2 (disks) or 3 (spheres)")):
     """Speed on dense sheared packings: contact updates/s, detection, s/step and s/unit strain, iterations,
     memory, JIT, warm start, variants and threads (docs/performance.md).
 
@@ -266,8 +271,11 @@ def bench_speed(quick: bool = typer.Option(False, "--quick", help="N = 10^3 and 
     bad = [n for n in (sizes or []) if n < 100]
     if bad:
         _fail_input([("--sizes", f"{b}: at least 100 grains") for b in bad])
-    folder = out or Path("runs/bench_speed_quick" if quick else "runs/bench_speed")
-    speed_main(quick=quick, out=folder, sizes=sizes or None, skip_jit=skip_jit, log=typer.echo)
+    if dimension not in (2, 3):
+        _fail_input([("--dimension", f"{dimension}: 2 or 3")])
+    tag = "" if dimension == 2 else f"_{dimension}d"
+    folder = out or Path(f"runs/bench_speed{tag}_quick" if quick else f"runs/bench_speed{tag}")
+    speed_main(quick=quick, out=folder, sizes=sizes or None, skip_jit=skip_jit, log=typer.echo, dim=dimension)
     typer.echo((Path(folder) / "speed.md").read_text(encoding="utf-8"))
 
 

@@ -28,7 +28,6 @@ from pydantic import (
     Field,
     Tag,
     ValidationError,
-    field_validator,
     model_validator,
 )
 
@@ -43,7 +42,9 @@ else:  # pragma: no cover
 COMPONENTS = {2: ("xx", "yy", "xy"), 3: ("xx", "yy", "zz", "xy", "xz", "yz")}
 AXIS = {"x": 0, "y": 1, "z": 2}
 #: largest packing fraction the generator reaches reliably in seconds (random gas + overlap removal);
-#: beyond it the overlap removal slows down sharply as the random close packing (~0.84 in 2D) nears.
+#: beyond it the overlap removal slows down sharply as the random close packing (~0.84 in 2D, ~0.64 in 3D)
+#: nears. Measured in 3D (uniform radii 0.8-1.2, 2 shared cores): 10^5 spheres at 0.4 in 1.5 s, at 0.55 in
+#: 3-4 s (every distribution of the case format), at 0.6 in 15 s; 10^4 spheres at 0.62 take 45 s, 0.64 fails.
 MAX_GENERATED_PACKING_FRACTION = {2: 0.80, 3: 0.55}
 
 
@@ -78,13 +79,6 @@ class Simulation(_Model):
     dimension: Literal[2, 3] = Field(2, description="2 (disks) or 3 (spheres)")
     seed: Annotated[int, Field(ge=0)] = Field(1, description="all randomness comes from here")
     dt: PositiveFloat = Field(description="time step [s] (a stage may override it)")
-
-    @field_validator("dimension")
-    @classmethod
-    def _only_2d_yet(cls, v):
-        if v == 3:
-            raise ValueError("dimension = 3 (spheres) is not available in this version; use 2 (disks)")
-        return v
 
 
 # --------------------------------------------------------------------------- [particles]
@@ -394,7 +388,8 @@ class Case(_Model):
                 problems.append((where, "give either snapshot_every or snapshot_every_strain, not both"))
             for comp in st.control:
                 if comp not in comps:
-                    if len(comp) == 2 and comp[0] in AXIS and comp[1] in AXIS and AXIS[comp[0]] > AXIS[comp[1]]:
+                    # the hint names the transpose only where it exists (2D has no zx -> xz to offer)
+                    if len(comp) == 2 and comp[::-1] in comps and AXIS[comp[0]] > AXIS[comp[1]]:
                         problems.append((f"{where}.control.{comp}",
                                          f"'{comp}' is a lower-triangular component; h is kept upper "
                                          f"triangular (rigid rotation removed): control {comp[1] + comp[0]} "
@@ -428,7 +423,8 @@ class Case(_Model):
 
 def _check_h(h, dim) -> list[tuple[str, str]]:
     if len(h) != dim or any(len(row) != dim for row in h):
-        return [("cell.h", f"must be a {dim}x{dim} matrix (rows), e.g. [[Lx, 0.0], [0.0, Ly]]")]
+        example = "[[Lx, 0.0], [0.0, Ly]]" if dim == 2 else "[[Lx, 0.0, 0.0], [0.0, Ly, 0.0], [0.0, 0.0, Lz]]"
+        return [("cell.h", f"must be a {dim}x{dim} matrix (rows) in {dim}D, e.g. {example}")]
     probs = []
     for r in range(dim):
         for c in range(r):
@@ -458,7 +454,9 @@ def _check_until(st: Stage, where: str, comps) -> list[tuple[str, str]]:
         needs_limit.append("equilibrium")
     for comp, target in strains.items():
         if comp not in comps:
-            probs.append((f"{where}.until.strain_{comp}", f"no component {comp} in this dimension"))
+            dim = 2 if len(comps) == 3 else 3
+            probs.append((f"{where}.until.strain_{comp}", f"no component {comp} in {dim}D: use "
+                                                           + ", ".join(f"strain_{c}" for c in comps)))
             continue
         ctrl = st.control.get(comp)
         if isinstance(ctrl, StrainRateControl):

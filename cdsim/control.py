@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdsim.config import COMPONENTS, Stage, StressControl, component_index
+from cdsim.state import CellBody
 
 #: C in m_h = C * M_grains * <d> / L  (tau_h / t_i = sqrt(C phi) ~ 0.3 for dense packings), see module doc
 AUTO_MASS_FACTOR = 0.1
@@ -137,6 +138,24 @@ class CellControl:
             return 0.0
         G = M @ hinv.T
         return float(-dt * sum(hdot[k, l] * G[k, l] for k, l in self.strain_comps))
+
+    def body(self, hdot_raw: np.ndarray, hbound: np.ndarray) -> CellBody:
+        """The cell as a body of this step's sweep (cdsim/core/cellbody.py): no stress-controlled component
+        gives an empty body that the kernels skip (a fully strain-controlled scene pays nothing for it)."""
+        d = self.dim
+        comps = np.array(self.stress_comps, np.int64).reshape(-1, 2)
+        inv_mh = 1.0 / self.mass if self.any_stress else 0.0
+        return CellBody(np.zeros((d, d)), hdot_raw, hbound, comps, self.mask, inv_mh)
+
+    def dissipation(self, hdot: np.ndarray, hdot0: np.ndarray, hdot_raw: np.ndarray) -> float:
+        """Energy removed by the cell over one step: the implicit Euler loss 1/2 m_h |hdot - hdot0|^2, plus the
+        work of the rate bound: the clip removes the impulse m_h (hdot_raw - hdot) from the cell, a constraint
+        force whose work over the step is -m_h (hdot_raw - hdot) : hdot (>= 0 removed, since the clip only
+        shrinks |hdot|)."""
+        if not self.any_stress:
+            return 0.0
+        return self.mass * sum(0.5 * (hdot[k, l] - hdot0[k, l]) ** 2 + (hdot_raw[k, l] - hdot[k, l]) * hdot[k, l]
+                               for k, l in self.stress_comps)
 
     def cell_kinetic_energy(self, hdot: np.ndarray) -> float:
         return float(0.5 * self.mass * sum(hdot[k, l] ** 2 for k, l in self.stress_comps))

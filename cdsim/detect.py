@@ -121,6 +121,6 @@ def transfer_warm_start(old: PairList, new: PairList, n_particles: int) -> int:
     hit = kos[pos_c] == kn
     src = order[pos_c[hit]]
     dst = np.nonzero(hit)[0]
-    new.Pn[dst] = old.Pn[src]
-    new.Pt[dst] = old.Pt[src]
+    new.P[dst] = old.P[src]
+    new.tangent[dst] = old.tangent[src]
     return int(hit.sum())

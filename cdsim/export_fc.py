@@ -1,16 +1,23 @@
 """Export one step's contact problem as a frictional contact problem u = W r + q (Siconos convention).
 
-Per contact c, blocks ordered [n, t] (t = (-n_y, n_x)), r_c = (P_n, P_t) the impulse of i on j over the
-step, u_c the velocity the contact law acts on, shifted by cdsim's targets so that the law is the plain
-Signorini-Coulomb one:  u_n = (relative normal velocity) - c_n,  u_t = (relative tangential velocity) + c_t,
-with 0 <= r_n _|_ u_n >= 0, |r_t| <= mu r_n, r_t opposing u_t when sliding (cdsim/core/cd2d.py).
+Per contact c, blocks ordered as cdsim's contact frame: [n, t] in 2D (t = z x n = (-n_y, n_x)), [n, t1, t2]
+in 3D (t2 = n x t1); r_c = (P_n, P_t[1], [P_t2]) the impulse of i on j over the step (the rows of
+``Contacts.P``), u_c the velocity the contact law acts on, shifted by cdsim's targets so that the law is the
+plain Signorini-Coulomb one:  u_n = (relative normal velocity) - c_n,  u_t = (relative tangential velocity)
++ c_t, with 0 <= r_n _|_ u_n >= 0, |r_t| <= mu r_n, r_t opposing u_t when sliding (cdsim/core/contact.py).
 
     W = H M^-1 H^T,   q = H [v_free; w_free] + (affine velocity hdot ds projected) + (-c_n, +c_t)
 
-H (2 nc, 3 N): row 2c = n . (v_j - v_i), row 2c+1 = t . (v_j - v_i) - r_i w_i - r_j w_j; M^-1 = diag(1/m,
-1/m, 1/I) per grain. Only for steps without a stress-controlled cell component (the cell body would add
-a dense rank-3 term to W). The oracle: after any cdsim solve of the same problem from the same start,
-the contact velocities computed from the grains equal W r + q to round-off (tests/test_solver_variants.py).
+H (d nc, k N), k = 3 grain velocities in 2D (v_x, v_y, w_z), 6 in 3D (v, w): row block c holds
+frame_r . (v_j - v_i) and the rotational part of cdsim/core/contact.relative_velocity (2D: u_t gets
+-r_i w_i - r_j w_j; 3D, with Omega = r_i w_i + r_j w_j: u_t1 gets -Omega . t2, u_t2 gets +Omega . t1);
+M^-1 = diag(1/m per translation, 1/I per rotation). Only for steps without a stress-controlled cell
+component (the cell body would add a dense rank-(number of components) term to W). The oracle: after any
+cdsim solve of the same problem from the same start, the contact velocities computed from the grains
+equal W r + q to round-off (tests/test_solver_variants.py).
+
+A problem ``pb`` is a :class:`cdsim.bench_speed.Problem` (or anything with n, C (Contacts), v_free, w_free,
+inv_m, inv_I, cell, mu).
 """
 
 from __future__ import annotations
@@ -18,69 +25,118 @@ from __future__ import annotations
 import numpy as np
 
 
+def _dofs(d: int) -> tuple[int, list[int]]:
+    """(velocities per grain, the state's angular components they hold): 2D (v_x, v_y, w_z), 3D (v, w)."""
+    return (3, [2]) if d == 2 else (6, [0, 1, 2])
+
+
 def contact_operator(pb) -> tuple[np.ndarray, np.ndarray]:
-    """(H dense (2 nc, 3 N), M^-1 diagonal (3 N,)) of a captured problem (cdsim.bench_speed.Problem). Dense:
-    meant for the few-thousand-contact problems of the Siconos comparison (its 2D driver densifies W anyway)."""
-    a = pb.arrays
+    """(H dense (d nc, k N), M^-1 diagonal (k N,)) of a captured problem. Dense: meant for the
+    few-thousand-contact problems of the Siconos comparison (its 2D driver densifies W anyway)."""
+    C = pb.C
     nc = pb.n
-    i = a["ci"].astype(np.int64)
-    j = a["cj"].astype(np.int64)
-    nx, ny = a["nx"], a["ny"]
-    tx, ty = -ny, nx
-    rows = np.concatenate([np.repeat(2 * np.arange(nc), 4), np.repeat(2 * np.arange(nc) + 1, 6)])
-    cols = np.concatenate([
-        np.stack([3 * j, 3 * j + 1, 3 * i, 3 * i + 1], 1).ravel(),
-        np.stack([3 * j, 3 * j + 1, 3 * i, 3 * i + 1, 3 * i + 2, 3 * j + 2], 1).ravel()])
-    vals = np.concatenate([
-        np.stack([nx, ny, -nx, -ny], 1).ravel(),
-        np.stack([tx, ty, -tx, -ty, -a["rci"], -a["rcj"]], 1).ravel()])
+    d = C.frame.shape[1]
+    k, _ = _dofs(d)
     N = pb.inv_m.shape[0]
-    H = np.zeros((2 * nc, 3 * N))
-    np.add.at(H, (rows, cols), vals)
-    minv = np.stack([pb.inv_m, pb.inv_m, pb.inv_I], 1).ravel()
+    i = C.i[:nc].astype(np.int64)
+    j = C.j[:nc].astype(np.int64)
+    F = C.frame[:nc]                      # (nc, d, d) rows n, t1[, t2]
+    H = np.zeros((d * nc, k * N))
+    rows = d * np.arange(nc)
+    for r in range(d):
+        for a in range(d):
+            H[rows + r, k * j + a] += F[:, r, a]
+            H[rows + r, k * i + a] -= F[:, r, a]
+    ri, rj = C.ri[:nc], C.rj[:nc]
+    if d == 2:
+        H[rows + 1, k * i + 2] -= ri
+        H[rows + 1, k * j + 2] -= rj
+    else:
+        for a in range(3):
+            H[rows + 1, k * i + 3 + a] -= ri * F[:, 2, a]
+            H[rows + 1, k * j + 3 + a] -= rj * F[:, 2, a]
+            H[rows + 2, k * i + 3 + a] += ri * F[:, 1, a]
+            H[rows + 2, k * j + 3 + a] += rj * F[:, 1, a]
+    minv = np.concatenate([np.repeat(pb.inv_m[:, None], d, 1), np.repeat(pb.inv_I[:, None], k - d, 1)], 1).ravel()
     return H, minv
 
 
+def _grain_vector(v, w) -> np.ndarray:
+    """[v; w] of the grains in the layout of contact_operator's columns (w (N, 3): 2D takes w_z)."""
+    d = v.shape[1]
+    _, rot = _dofs(d)
+    return np.concatenate([v, np.asarray(w)[:, rot]], 1).ravel()
+
+
+def _affine_and_targets(pb) -> np.ndarray:
+    """(d nc,) the affine velocity hdot ds in the contact frames, shifted by the targets (-c_n, +c_t)."""
+    C = pb.C
+    nc = pb.n
+    hd = np.triu(pb.cell.hdot)
+    a = C.ds[:nc] @ hd.T                        # (hdot ds)_a = sum_{b >= a} hdot_ab ds_b
+    u = np.einsum("kra,ka->kr", C.frame[:nc], a)
+    u[:, 0] -= C.target[:nc, 0]
+    u[:, 1:] += C.target[:nc, 1:]
+    return u.ravel()
+
+
 def export_problem(pb) -> dict:
-    """W (dense), q, mu, r0 (the warm start) of a captured problem, in the [n, t] block convention."""
-    a = pb.arrays
+    """dim, W (dense), q, mu, r0 (the warm start) of a captured problem, in the contact-frame block convention."""
+    if pb.cell.comps.shape[0] > 0:
+        raise ValueError("export_problem: a step with stress-controlled cell components (the cell body is not "
+                         "in W)")
+    d = pb.C.frame.shape[1]
     H, minv = contact_operator(pb)
     W = (H * minv[None, :]) @ H.T
-    x = np.stack([pb.v_free[:, 0], pb.v_free[:, 1], pb.w_free], 1).ravel()
-    q = H @ x
-    ax = pb.hdot[0, 0] * a["dsx"] + pb.hdot[0, 1] * a["dsy"]
-    ay = pb.hdot[1, 1] * a["dsy"]
-    q[0::2] += ax * a["nx"] + ay * a["ny"] - a["cn"]
-    q[1::2] += -ax * a["ny"] + ay * a["nx"] + a["ct"]
-    r0 = np.stack([pb.Pn0, pb.Pt0], 1).ravel()
-    return {"dim": 2, "W": W, "q": q, "mu": np.full(pb.n, pb.mu), "r0": r0}
+    q = H @ _grain_vector(pb.v_free, pb.w_free) + _affine_and_targets(pb)
+    r0 = pb.C.P[:pb.n].ravel().copy()
+    return {"dim": d, "W": W, "q": q, "mu": np.full(pb.n, pb.mu), "r0": r0}
 
 
 def contact_velocities(pb, v, w, hdot=None) -> np.ndarray:
-    """u (2 nc,) of the problem's contacts at grain velocities v, w (the left side of u = W r + q)."""
-    a = pb.arrays
-    hd = pb.hdot if hdot is None else hdot
-    i, j = a["ci"], a["cj"]
-    dvx = v[j, 0] - v[i, 0] + hd[0, 0] * a["dsx"] + hd[0, 1] * a["dsy"]
-    dvy = v[j, 1] - v[i, 1] + hd[1, 1] * a["dsy"]
-    u = np.empty(2 * pb.n)
-    u[0::2] = dvx * a["nx"] + dvy * a["ny"] - a["cn"]
-    u[1::2] = -dvx * a["ny"] + dvy * a["nx"] - (a["rci"] * w[i] + a["rcj"] * w[j]) + a["ct"]
-    return u
+    """u (d nc,) of the problem's contacts at grain velocities v (N, d), w (N, 3) (the left side of
+    u = W r + q), computed directly from the grains (contact.relative_velocity's formula, target-shifted)."""
+    C = pb.C
+    nc = pb.n
+    d = v.shape[1]
+    hd = np.triu(pb.cell.hdot if hdot is None else hdot)
+    i = C.i[:nc]
+    j = C.j[:nc]
+    F = C.frame[:nc]
+    U = v[j] - v[i] + C.ds[:nc] @ hd.T
+    u = np.einsum("kra,ka->kr", F, U)
+    ri = C.ri[:nc]
+    rj = C.rj[:nc]
+    w = np.asarray(w)
+    if d == 2:
+        u[:, 1] -= ri * w[i, 2] + rj * w[j, 2]
+    else:
+        om = ri[:, None] * w[i] + rj[:, None] * w[j]
+        u[:, 1] -= np.einsum("ka,ka->k", om, F[:, 2])
+        u[:, 2] += np.einsum("ka,ka->k", om, F[:, 1])
+    u[:, 0] -= C.target[:nc, 0]
+    u[:, 1:] += C.target[:nc, 1:]
+    return u.ravel()
 
 
-def natural_map_residual(W, q, mu, r) -> float:
+def natural_map_residual(W, q, mu, r, dim: int | None = None) -> float:
     """|r - Proj_K(r - u~)| / (1 + |q|), u = W r + q, u~ = u + mu |u_t| e_n (De Saxce), K the Coulomb cones:
-    the same formula as ../shared/tools/siconos_fc.py, written independently."""
+    the same formula as ../shared/tools/siconos_fc.py, written independently. dim: the block size (default:
+    len(r) / len(mu))."""
+    mu = np.asarray(mu, float)
+    d = int(dim) if dim is not None else r.shape[0] // mu.shape[0]
     u = W @ r + q
-    R = r.reshape(-1, 2)
-    U = u.reshape(-1, 2)
-    yn = R[:, 0] - (U[:, 0] + mu * np.abs(U[:, 1]))
-    yt = R[:, 1] - U[:, 1]
-    at = np.abs(yt)
-    pn = np.where(at <= mu * yn, yn, np.where(mu * at <= -yn, 0.0, (yn + mu * at) / (1.0 + mu * mu)))
-    pt = np.where(at <= mu * yn, yt, np.where(mu * at <= -yn, 0.0, mu * pn * np.sign(yt)))
-    e = np.concatenate([R[:, 0] - pn, R[:, 1] - pt])
+    R = r.reshape(-1, d)
+    U = u.reshape(-1, d)
+    yn = R[:, 0] - (U[:, 0] + mu * np.linalg.norm(U[:, 1:], axis=1))
+    yt = R[:, 1:] - U[:, 1:]
+    at = np.linalg.norm(yt, axis=1)
+    inside = at <= mu * yn
+    polar = ~inside & (mu * at <= -yn)
+    pn = np.where(inside, yn, np.where(polar, 0.0, (yn + mu * at) / (1.0 + mu * mu)))
+    # on the cone's surface: P_t = mu P_n yt / |yt| (|yt| > 0 there)
+    f = np.where(inside, 1.0, np.where(polar, 0.0, mu * pn / np.where(at > 0.0, at, 1.0)))
+    e = np.concatenate([R[:, 0] - pn, (R[:, 1:] - f[:, None] * yt).ravel()])
     return float(np.linalg.norm(e) / (1.0 + np.linalg.norm(q)))
 
 
@@ -91,5 +147,5 @@ def save_npz(path, prob: dict) -> None:
     nz = W != 0.0
     indptr = np.concatenate([[0], np.cumsum(nz.sum(1))]).astype(np.int64)
     rows_, cols_ = np.nonzero(nz)
-    np.savez(path, dim=2, q=prob["q"], mu=prob["mu"], r0=prob["r0"], W_data=W[rows_, cols_], W_indices=cols_,
-             W_indptr=indptr, W_shape=np.array(W.shape))
+    np.savez(path, dim=int(prob["dim"]), q=prob["q"], mu=prob["mu"], r0=prob["r0"], W_data=W[rows_, cols_],
+             W_indices=cols_, W_indptr=indptr, W_shape=np.array(W.shape))

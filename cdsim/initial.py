@@ -23,7 +23,7 @@ from cdsim.generate import (
     sample_radii,
 )
 from cdsim.io.checkpoint import NotAStateError, load_state
-from cdsim.state import Energy, PairList, SimState, grain_mass_inertia
+from cdsim.state import Energy, PairList, SimState, angular_array, grain_mass_inertia
 from cdsim.step import AUTO_MARGIN
 
 #: most grains a generated sample may have (memory: about 1 kB per grain over all arrays)
@@ -224,7 +224,7 @@ def initial_state(case: Case, base_dir: Path | None = None) -> SimState:
             v = rng.standard_normal((n, dim))
             v -= (mass[:, None] * v).sum(0) / mass.sum()
             v *= case.particles.velocity_rms / np.sqrt(np.mean(np.sum(v * v, axis=1)))
-        w = np.zeros(n) if dim == 2 else np.zeros((n, 3))
+        w = np.zeros((n, 3))
         st = SimState(
             dim=dim, s=s, v=v, w=w, radius=radius, mass=mass, inertia=inertia, ids=np.arange(n, dtype=np.int64),
             image=np.zeros((n, dim), np.int64), disp=np.zeros((n, dim)), h=h.copy(), hdot=np.zeros((dim, dim)),
@@ -256,8 +256,7 @@ def state_from_arrays(positions, radius, h, density: float = 1.0, velocities=Non
     if inertia is not None:
         I = np.asarray(inertia, float) * np.ones(n)
     v = np.zeros((n, dim)) if velocities is None else np.array(velocities, float).reshape(n, dim)
-    w = (np.zeros(n) if dim == 2 else np.zeros((n, 3))) if angular_velocities is None \
-        else np.array(angular_velocities, float)
+    w = np.zeros((n, 3)) if angular_velocities is None else angular_array(angular_velocities, n)
     return SimState(dim=dim, s=s, v=v, w=w, radius=radius, mass=m, inertia=I, ids=np.arange(n, dtype=np.int64),
                     image=image, disp=np.zeros((n, dim)), h=h.copy(), hdot=np.zeros((dim, dim)),
                     T_acc=np.eye(dim, dtype=np.int64), h0_run=h.copy(), h0_stage=h.copy(), h_ref=h.copy(),

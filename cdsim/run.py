@@ -220,7 +220,7 @@ class Run:
         n = pairs.n
         dt = st.dt_prev if st.dt_prev > 0 else self.case.simulation.dt
         if self.case.output.snapshot_contacts and n:
-            sel = np.nonzero(pairs.Pn[:n] > 0.0)[0]
+            sel = np.nonzero(pairs.P[:n, 0] > 0.0)[0]
         else:
             sel = np.zeros(0, np.int64)
         pi = pairs.pi[sel].astype(np.int64)
@@ -228,9 +228,19 @@ class Run:
         ds = st.s[pj] + pairs.shift[sel] - st.s[pi]
         a = pos[pi]
         b = a + ds @ h.T
+        P = pairs.P[sel]
+        if self.dim == 2:
+            tangential = P[:, 1] / dt   # along t = z x n, as a signed scalar
+        else:
+            # world vector P_t1 t1 + P_t2 t2, with t2 = n x t1 (cdsim/core/contact.py)
+            nrm = b - a
+            nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+            t1 = pairs.tangent[sel]
+            tangential = (P[:, 1:2] * t1 + P[:, 2:3] * np.cross(nrm, t1)) / dt
         self.snaps.write(step=st.step, time=st.time, stage=stage_index, positions=pos, radius=st.radius,
-                         velocity=st.v, angular_velocity=st.w, ids=st.ids, contact_a=a, contact_b=b,
-                         normal_force=pairs.Pn[sel] / dt, tangential_force=pairs.Pt[sel] / dt,
+                         velocity=st.v, angular_velocity=st.w, ids=st.ids,
+                         contact_a=a, contact_b=b,
+                         normal_force=P[:, 0] / dt, tangential_force=tangential,
                          particle_i=st.ids[pi], particle_j=st.ids[pj], h=h, mass=st.mass, hdot=st.hdot)
 
     def _history(self) -> dict:
@@ -826,8 +836,8 @@ def print_summary(result: RunResult, file=sys.stdout) -> None:
     lines = [
         f"cdsim {s['cdsim_version']}  {s['case']}  ->  {s['run_dir']}",
         f"status: {s['status']} (exit {s['exit_code']})" + (f"  {s['message']}" if s["message"] else ""),
-        f"{s['n_particles']} grains, {s['dimension']}D, {s['steps']} steps, t = {s['time']:.6g} s, "
-        f"{s['remaps']} remaps, {s['rebuilds']} neighbour rebuilds",
+        f"{s.get('n_particles', '?')} grains, {s.get('dimension', '?')}D, {s.get('steps', 0)} steps, "
+        f"t = {s.get('time', 0.0):.6g} s, {s.get('remaps', 0)} remaps, {s.get('rebuilds', 0)} neighbour rebuilds",
         "stages:",
     ]
     for r in s["stages"]:

@@ -7,6 +7,7 @@ object (cdsim/io/checkpoint.py) and a resumed run equals the uninterrupted one.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -17,8 +18,10 @@ class PairList:
 
     pi, pj   (cap,) int32   particle indices, pi < pj
     shift    (cap, d) int32 image shift n of j: l = h (s_j + n - s_i)
-    Pn, Pt   (cap,) float64 impulses [N s] of the last step in which the pair was active (else 0);
-             Pt is (cap, d-1) in 3D
+    P        (cap, d) float64 impulse [N s] in the contact frame [P_n, P_t1, (P_t2)] of the last step in which
+             the pair was active (else 0)
+    tangent  (cap, d) float64 the contact's t1 at that step (3D: transported to keep (P_t1, P_t2) meaningful;
+             2D: z x n, kept for a uniform layout)
     n        number of valid rows
     margin   the skin used at the last rebuild [m]
     """
@@ -26,17 +29,68 @@ class PairList:
     pi: np.ndarray
     pj: np.ndarray
     shift: np.ndarray
-    Pn: np.ndarray
-    Pt: np.ndarray
+    P: np.ndarray
+    tangent: np.ndarray
     n: int = 0
     margin: float = 0.0
 
     @classmethod
     def empty(cls, dim: int, capacity: int) -> PairList:
         cap = max(int(capacity), 16)
-        pt_shape = (cap,) if dim == 2 else (cap, dim - 1)
         return cls(np.zeros(cap, np.int32), np.zeros(cap, np.int32), np.zeros((cap, dim), np.int32),
-                   np.zeros(cap), np.zeros(pt_shape))
+                   np.zeros((cap, dim)), np.zeros((cap, dim)))
+
+
+class Contacts(NamedTuple):
+    """The active contacts of a step (gap < alert), one row each; kernels read and write them in place
+    (cdsim/core/contact.py has the notation). cap rows, the first n_active valid.
+
+    pair (cap,) int64 Verlet-pair row; i, j (cap,) int32 grains; frame (cap, d, d) rows n, t1[, t2];
+    ds (cap, d) reduced branch vector; branch (cap, d) l = h ds [m]; gap, ri, rj (cap,) [m];
+    wn, wt (cap,) inverse local Delassus entries [kg]; target (cap, d) formal-velocity targets [m/s];
+    P (cap, d) impulse in the frame [N s] (per unit length in 2D); J (cap, d, d) or (1, d, d) cell Jacobian
+    rows [1/m^0: reduced], allocated full size only while a component is stress-controlled.
+    """
+
+    pair: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    frame: np.ndarray
+    ds: np.ndarray
+    branch: np.ndarray
+    gap: np.ndarray
+    ri: np.ndarray
+    rj: np.ndarray
+    wn: np.ndarray
+    wt: np.ndarray
+    target: np.ndarray
+    P: np.ndarray
+    J: np.ndarray
+
+    @classmethod
+    def allocate(cls, dim: int, cap: int, with_cell: bool) -> Contacts:
+        f = lambda *shape: np.zeros((cap, *shape))  # noqa: E731
+        return cls(np.zeros(cap, np.int64), np.zeros(cap, np.int32), np.zeros(cap, np.int32), f(dim, dim), f(dim),
+                   f(dim), f(), f(), f(), f(), f(), f(dim), f(dim),
+                   np.zeros((cap if with_cell else 1, dim, dim)))
+
+    @property
+    def capacity(self) -> int:
+        return self.i.shape[0]
+
+
+class CellBody(NamedTuple):
+    """The cell as a body of the sweep for one step (cdsim/core/cellbody.py): hdot (d, d) the clipped cell
+    velocity [m/s], hdot_raw (d, d) the unclipped implicit value, bound (d, d) the rate bound, comps (ns, 2)
+    int64 the stress-controlled components (k, l), mask (d, d) 1.0 on them, inv_mh 1/m_h [1/kg] (0 when
+    ns = 0)."""
+
+    hdot: np.ndarray
+    hdot_raw: np.ndarray
+    bound: np.ndarray
+    comps: np.ndarray
+    mask: np.ndarray
+    inv_mh: float
 
 
 @dataclass
@@ -61,8 +115,9 @@ class Energy:
 class SimState:
     """Particles, cell, neighbour list and clocks.
 
-    s (N, d) reduced coordinates in [0,1); v (N, d) fluctuating velocity [m/s]; w (N,) angular velocity
-    [rad/s] (2D; (N, 3) in 3D); radius, mass, inertia (N,) [m, kg, kg m^2] (2D: per unit thickness);
+    s (N, d) reduced coordinates in [0,1); v (N, d) fluctuating velocity [m/s]; w (N, 3) angular
+    velocity [rad/s] in both dimensions (2D: only w[:, 2], about z, is used); radius, mass, inertia (N,)
+    [m, kg, kg m^2] (2D: per unit thickness);
     ids (N,) int64 stable particle ids; image (N, d) int64 periodic image counters (unwrapped
     s = s + image); disp (N, d) real-space fluctuating displacement since the last rebuild [m].
     h, hdot (d, d) cell matrix and its velocity; T_acc (d, d) int64 product of all modular remaps;
@@ -126,3 +181,13 @@ def grain_mass_inertia(radius: np.ndarray, density: float, dim: int) -> tuple[np
 
 def grain_volume(radius: np.ndarray, dim: int) -> np.ndarray:
     return np.pi * radius ** 2 if dim == 2 else 4.0 / 3.0 * np.pi * radius ** 3
+
+
+def angular_array(w, n: int) -> np.ndarray:
+    """Angular velocities as the state holds them, (N, 3) in both dimensions: a 2D (N,) array is w_z."""
+    w = np.asarray(w, float)
+    if w.ndim == 1:
+        out = np.zeros((n, 3))
+        out[:, 2] = w
+        return out
+    return np.array(w, float).reshape(n, 3)

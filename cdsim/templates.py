@@ -11,6 +11,11 @@ TEMPLATES = {
     "biaxial": ("biaxial.toml", "biaxial test: sigma_xx imposed, yy compressed at a strain rate"),
     "simple-shear": ("simple_shear.toml", "compression to p, then simple shear at constant normal stress"),
     "mixed": ("mixed.toml", "creep under an imposed shear stress (off-diagonal stress control)"),
+    "iso-compression-3d": ("iso_compression_3d.toml",
+                           "3D: isotropic compression of a gas of spheres to a pressure (six components)"),
+    "triaxial-3d": ("triaxial_3d.toml", "3D: true triaxial test, sigma_xx = sigma_yy held, zz shortened by 20 %"),
+    "simple-shear-3d": ("simple_shear_3d.toml", "3D: compression, then simple shear in xy at constant sigma_yy"),
+    "jamming-3d": ("jamming_3d.toml", "3D: frictionless jamming of a gas compressed by stress control"),
 }
 
 

@@ -13,24 +13,24 @@ import numpy as np
 
 
 def warmup(dim: int = 2) -> float:
-    """Run a few steps of a 3-disk case with stress and with strain control. Returns seconds spent."""
+    """Run a few steps of a 3-grain case (disks or spheres) with stress and with strain control. Returns
+    seconds spent."""
     t0 = time.perf_counter()
-    from cdsim.config import case_from_dict
+    from cdsim.config import COMPONENTS, case_from_dict
     from cdsim.control import CellControl
     from cdsim.initial import initial_state
     from cdsim.step import Stepper
 
+    comps = COMPONENTS[dim]
+    stress = {c: {"stress": 1.0 if c[0] == c[1] else 0.0} for c in comps}
+    strain = {c: {"strain_rate": {"yy": -0.1, "xy": 0.1}.get(c, 0.0)} for c in comps}
     base = {
         "simulation": {"dimension": dim, "dt": 1e-3, "seed": 0},
         "particles": {"count": 3, "density": 1.0, "radius": {"distribution": "mono", "value": 0.1},
                       "velocity_rms": 0.5},
         "contact": {"friction": 0.3, "restitution_normal": 0.5},
-        "cell": {"h": [[1.0, 0.0], [0.0, 1.0]]},
-        "stages": [
-            {"until": {"steps": 3}, "control": {"xx": {"stress": 1.0}, "yy": {"stress": 1.0}, "xy": {"stress": 0.0}}},
-            {"until": {"steps": 3}, "control": {"xx": {"strain_rate": 0.0}, "yy": {"strain_rate": -0.1},
-                                                "xy": {"strain_rate": 0.1}}},
-        ],
+        "cell": {"h": np.eye(dim).tolist()},
+        "stages": [{"until": {"steps": 3}, "control": stress}, {"until": {"steps": 3}, "control": strain}],
     }
     case = case_from_dict(base)
     st = initial_state(case)

@@ -15,6 +15,14 @@ OpenDataFile picks, Xdmf3ReaderS in 5.11) or the .xdmf file itself. The picture:
   grain, never cross it;
 - the cell: its edges (block 2) as thick black lines.
 
+3D runs (detected from the cell block: 8 corners instead of 4) are drawn in perspective from an oblique
+camera (``--azimuth``, ``--elevation``, z up): the grains as shaded spheres of their true radius (same
+glyph: sphere of radius 0.5 scaled by 2 ``radius``), translucent by default (``--sphere-opacity``, 0.35 in
+3D) so that the force chains inside the sample show, the chains as shaded dark tubes with the same radius
+rule (``--chain-width`` 0.3 by default), the 12 cell edges as lines. ``--sphere-opacity 1`` draws
+opaque spheres (the sample's surface).
+2D rendering is unchanged.
+
 Blocks are picked by index among the leaves of the reader's output (0 particles, 1 contacts, 2 cell): the
 readers name and nest them differently (Xdmf3ReaderS puts the three grids in one multipiece).
 ``--step K`` is the snapshot (ParaView time-step) index, 0-based; negative counts from the end; default
@@ -35,12 +43,18 @@ def parse_args(argv):
     p.add_argument("--out", default=None, help="PNG to write (default RUN/render_<K>.png)")
     p.add_argument("--reader", default="auto", help="auto (OpenDataFile), Xdmf3ReaderS, Xdmf3ReaderT or XDMFReader")
     p.add_argument("--size", default="1300x1100", help="image size WxH in pixels (the right 12 %% hold the colour bar)")
-    p.add_argument("--chain-width", type=float, default=0.5,
-                   help="largest tube radius, in mean grain radii (default 0.5)")
+    p.add_argument("--chain-width", type=float, default=None,
+                   help="largest tube radius, in mean grain radii (default 0.5 in 2D, 0.3 in 3D)")
     p.add_argument("--chain-ref", type=float, default=3.0,
                    help="tube radius = chain-width * <R> * f_n / (chain-ref * <f_n>), capped at chain-width * <R>; "
                         "0: proportional to f_n / max f_n, no cap (default 3)")
     p.add_argument("--colormap", default="Cool to Warm")
+    p.add_argument("--sphere-opacity", type=float, default=None,
+                   help="opacity of the grains (default 1 in 2D, 0.35 in 3D so that the chains inside show)")
+    p.add_argument("--azimuth", type=float, default=-55.0,
+                   help="3D: camera azimuth in degrees about z, from the -y axis towards +x (default -55)")
+    p.add_argument("--elevation", type=float, default=22.0,
+                   help="3D: camera elevation in degrees above the xy plane (default 22)")
     p.add_argument("--json", action="store_true", help="print a PV_RENDER {...} line with what was drawn")
     return p.parse_args(argv)
 
@@ -136,6 +150,9 @@ def main(argv):
     cell = leaf(simple, reader, 2)
     for s in (particles, contacts, cell):
         s.UpdatePipeline(t)
+    three_d = cell.GetDataInformation().GetNumberOfPoints() == 8   # 2D cells have 4 corners
+    opacity = args.sphere_opacity if args.sphere_opacity is not None else (0.35 if three_d else 1.0)
+    chain_width = args.chain_width if args.chain_width is not None else (0.3 if three_d else 0.5)
     pinfo = particles.GetDataInformation()
     n_particles = pinfo.GetNumberOfPoints()
     rr = array_range(particles, "POINTS", "radius", 0)
@@ -155,15 +172,20 @@ def main(argv):
     # --- grains: filled circles of the grain's radius, coloured by |v|
     glyph = simple.Glyph(Input=particles, GlyphType="Sphere")
     glyph.GlyphType.Radius = 0.5     # the default; ScaleFactor 2 then makes the glyph radius = radius
-    glyph.GlyphType.ThetaResolution = 48
-    glyph.GlyphType.PhiResolution = 9      # odd: a latitude ring on the equator, the outline is exact
+    glyph.GlyphType.ThetaResolution = 24 if three_d else 48
+    glyph.GlyphType.PhiResolution = 17 if three_d else 9   # odd: a latitude ring on the equator, exact outline
     glyph.OrientationArray = ["POINTS", "No orientation array"]
     glyph.ScaleArray = ["POINTS", "radius"]
     glyph.ScaleFactor = 2.0
     glyph.GlyphMode = "All Points"
     glyph.UpdatePipeline(t)
     gd = simple.Show(glyph, view)
-    gd.Ambient, gd.Diffuse, gd.Specular = 1.0, 0.0, 0.0   # flat colour: a sphere seen along z is a disk
+    if three_d:
+        gd.Ambient, gd.Diffuse, gd.Specular = 0.25, 0.8, 0.15  # shaded spheres
+    else:
+        gd.Ambient, gd.Diffuse, gd.Specular = 1.0, 0.0, 0.0   # flat colour: a sphere seen along z is a disk
+    if opacity < 1.0:
+        gd.Opacity = opacity
     simple.ColorBy(gd, ("POINTS", "velocity", "Magnitude"))
     lut = simple.GetColorTransferFunction("velocity")
     lut.ApplyPreset(args.colormap, True)
@@ -200,12 +222,12 @@ def main(argv):
         # proportional to normal_force up to --chain-ref times the mean force, constant above it
         fn_mean = float(np.mean(vtk_to_numpy(servermanager.Fetch(thr).GetCellData().GetArray("normal_force"))))
         f_ref = fn_mean * args.chain_ref if args.chain_ref > 0 else fr[1]
-        rmax_tube = args.chain_width * r_mean
+        rmax_tube = chain_width * r_mean
         calc.Function = f"min(normal_force * {rmax_tube / f_ref!r}, {rmax_tube!r})"
         c2p = simple.CellDatatoPointData(Input=calc)
         up = simple.Transform(Input=simple.ExtractSurface(Input=c2p))  # Tube wants polydata
         up.Transform = "Transform"
-        up.Transform.Translate = [0.0, 0.0, 1.5 * r_max]               # above the grains (spheres)
+        up.Transform.Translate = [0.0, 0.0, 0.0 if three_d else 1.5 * r_max]  # 2D: above the grains (spheres)
         tube = simple.Tube(Input=up)
         tube.Scalars = ["POINTS", "tube_radius"]
         tube.VaryRadius = "By Absolute Scalar"
@@ -214,8 +236,12 @@ def main(argv):
         tube.Capping = 1
         td = simple.Show(tube, view)
         td.ColorArrayName = ["POINTS", ""]
-        td.AmbientColor = td.DiffuseColor = [0.0, 0.0, 0.0]
-        td.Ambient, td.Diffuse, td.Specular = 1.0, 0.0, 0.0
+        if three_d:   # shaded dark tubes: their depth shows
+            td.AmbientColor = td.DiffuseColor = [0.12, 0.12, 0.12]
+            td.Ambient, td.Diffuse, td.Specular = 0.3, 0.7, 0.3
+        else:
+            td.AmbientColor = td.DiffuseColor = [0.0, 0.0, 0.0]
+            td.Ambient, td.Diffuse, td.Specular = 1.0, 0.0, 0.0
         cdata = servermanager.Fetch(thr)
         pts = vtk_to_numpy(cdata.GetPoints().GetData())
         seg = pts[1::2] - pts[0::2] if len(pts) >= 2 else np.zeros((0, 3))
@@ -224,11 +250,11 @@ def main(argv):
     # --- cell edges, lifted above the disks so that they are never hidden
     lift = simple.Transform(Input=cell)
     lift.Transform = "Transform"
-    lift.Transform.Translate = [0.0, 0.0, 2.0 * r_max]
+    lift.Transform.Translate = [0.0, 0.0, 0.0 if three_d else 2.0 * r_max]
     cd = simple.Show(lift, view)
     cd.ColorArrayName = ["POINTS", ""]
     cd.AmbientColor = cd.DiffuseColor = [0.0, 0.0, 0.0]
-    cd.LineWidth = 3.0
+    cd.LineWidth = 2.0 if three_d else 3.0
     cd.RenderLinesAsTubes = 1
 
     title = simple.Text(Text=f"{os.path.basename(run_dir)}  snapshot {k}  t = {t:.5g}  "
@@ -239,26 +265,52 @@ def main(argv):
     tdp.WindowLocation = "Upper Center"
 
     simple.Render(view)  # the first render resets the camera: set ours after it
-    # camera along -z, framing the grains (which stick out of the cell by at most a radius)
     b = glyph.GetDataInformation().GetBounds()
-    cx, cy = 0.5 * (b[0] + b[1]), 0.5 * (b[2] + b[3])
-    scale = 0.55 * builtins.max(b[3] - b[2], (b[1] - b[0]) * h / (0.86 * w))
-    cx += 0.06 * w / h * 2.0 * scale   # leave the right side to the colour bar
-    view.CameraFocalPoint = [cx, cy, 0.0]
-    view.CameraPosition = [cx, cy, 10.0 * builtins.max(b[1] - b[0], b[3] - b[2])]
-    view.CameraViewUp = [0.0, 1.0, 0.0]
-    view.CameraParallelScale = scale
-    view.CameraParallelProjection = 1
+    if three_d:
+        # perspective, z up, from the azimuth / elevation; the distance frames the bounding sphere of the
+        # glyphs in the 88 % of the width left of the colour bar
+        import math
+
+        view.CameraParallelProjection = 0
+        view.CameraViewAngle = 30.0
+        centre = [0.5 * (b[0] + b[1]), 0.5 * (b[2] + b[3]), 0.5 * (b[4] + b[5])]
+        bound_r = 0.5 * math.sqrt((b[1] - b[0]) ** 2 + (b[3] - b[2]) ** 2 + (b[5] - b[4]) ** 2)
+        az, el = math.radians(args.azimuth), math.radians(args.elevation)
+        direction = [math.sin(az) * math.cos(el), -math.cos(az) * math.cos(el), math.sin(el)]
+        half = math.radians(15.0)   # half the vertical view angle
+        half_w = math.atan(math.tan(half) * 0.86 * w / h)
+        dist = 1.02 * bound_r / math.sin(builtins.min(half, half_w))
+        # shift the focal point right in the image (towards the colour bar's opposite side)
+        right = [math.cos(az), math.sin(az), 0.0]
+        shift = 0.06 * w / h * 2.0 * dist * math.tan(half)
+        focal = [centre[k] + shift * right[k] for k in range(3)]
+        view.CameraFocalPoint = focal
+        view.CameraPosition = [focal[k] + dist * direction[k] for k in range(3)]
+        view.CameraViewUp = [0.0, 0.0, 1.0]
+    else:
+        # camera along -z, framing the grains (which stick out of the cell by at most a radius)
+        cx, cy = 0.5 * (b[0] + b[1]), 0.5 * (b[2] + b[3])
+        scale = 0.55 * builtins.max(b[3] - b[2], (b[1] - b[0]) * h / (0.86 * w))
+        cx += 0.06 * w / h * 2.0 * scale   # leave the right side to the colour bar
+        view.CameraFocalPoint = [cx, cy, 0.0]
+        view.CameraPosition = [cx, cy, 10.0 * builtins.max(b[1] - b[0], b[3] - b[2])]
+        view.CameraViewUp = [0.0, 1.0, 0.0]
+        view.CameraParallelScale = scale
+        view.CameraParallelProjection = 1
     simple.Render(view)
     simple.SaveScreenshot(out, view, ImageResolution=[w, h])
     gb = glyph.GetDataInformation().GetBounds()
+    axes = 3 if three_d else 2
+    expected = []
+    for a in range(axes):   # the extent of the disks / spheres (2D: x and y only)
+        expected += [float((xyz[:, a] - radius).min()), float((xyz[:, a] + radius).max())]
     report = {
         "file": out, "reader": reader.GetXMLName(), "snapshot": k, "time": t, "snapshots": n,
+        "dimension": 3 if three_d else 2, "cell_edges": cell.GetDataInformation().GetNumberOfCells(),
         "particles": n_particles, "contacts_in_block": n_block, "contacts_shown": n_shown,
         "max_contact_length": max_len, "r_max": r_max, "r_mean": r_mean,
         "glyph_bounds": list(gb),
-        "expected_glyph_bounds": [float((xyz[:, 0] - radius).min()), float((xyz[:, 0] + radius).max()),
-                                  float((xyz[:, 1] - radius).min()), float((xyz[:, 1] + radius).max())],
+        "expected_glyph_bounds": expected,
         "normal_force_range": list(fr) if fr else None,
     }
     print(f"pv_render: wrote {out} (snapshot {k}, t = {t:.6g}, {n_particles} grains, {n_shown} contacts)")

@@ -5,13 +5,14 @@
 
 1. A dense sheared packing (cdsim.bench_speed.prepare: gas at phi 0.8, compressed at 1e4 Pa, sheared),
    then a few steps of strain-controlled shear (mu = 0.5); the contact problem of each step is captured
-   as cdsim's solver saw it and exported as u = W r + q ([n, t] blocks, impulses; cdsim/export_fc.py),
-   with the warm start as r0.
+   as cdsim's solve phase received it (cdsim.bench_speed.CapturePhases) and exported as u = W r + q
+   ([n, t] blocks, impulses; cdsim/export_fc.py), with the warm start as r0.
 2. Siconos (Debian python3-siconos, only importable from /usr/bin/python3: installed with apt-get when
    missing) solves each problem with SICONOS_FRICTION_2D_NSGS to tolerance tol through
    ../shared/tools/siconos_fc.py (its 2D driver densifies W), from r0.
 3. cdsim solves exactly that problem (same contacts, same free velocities, same warm start) with its
-   NLGS sweep until its natural-map residual (the same formula, |r - Proj_K(r - u~)| / (1 + |q|), De Saxce
+   NLGS sweep (cdsim/core/sweep.py, the kernel a run uses) until its natural-map residual
+   (contact.natural_residual) (the same formula, |r - Proj_K(r - u~)| / (1 + |q|), De Saxce
    u~) is <= the one Siconos reached; that number of sweeps is then timed without residual checks.
 Reported per problem: contacts, iterations and time of both, the ratio cdsim/Siconos, and the solution
 difference max|r_cdsim - r_siconos| / max r_n. Written to <out>/siconos.md and siconos.csv.
@@ -69,6 +70,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
 
     from cdsim import bench_speed as bs
+    from cdsim import phases
+    from cdsim.core import sweep
+    from cdsim.core.contact import DIM, natural_residual
     from cdsim.export_fc import export_problem, natural_map_residual, save_npz
 
     ensure_siconos()
@@ -85,7 +89,7 @@ def main(argv=None) -> int:
         save_npz(path, prob)
         # cdsim with its own default stopping rule, for reference
         it_def, _, wk_def = bs.solve_variant(pb, "forward", pb.tol, 100000)
-        r_def = np.stack([wk_def.Pn, wk_def.Pt], 1).ravel()
+        r_def = wk_def.r()
         res_def = natural_map_residual(prob["W"], prob["q"], prob["mu"], r_def)
         for tol in a.tol:
             sol = siconos_solve(path, out / f"solution_{k}_{tol:g}.npz", tol, a.maxiter)
@@ -94,22 +98,19 @@ def main(argv=None) -> int:
             wk = bs.Work(pb)
             its = None
             scale = 1.0 + float(np.linalg.norm(prob["q"]))
-            from cdsim.core import cd2d
-
-            z = np.zeros(1)
-            args = wk.common()
+            kernel = phases.SWEEP_KERNEL[pb.dim]
+            no_perm = np.zeros(0, np.int64)
             for it in range(1, 200001):
-                cd2d.nlgs_sweep_2d(pb.n, *args, wk.hdot, wk.hdot_raw, wk.hbound, False, z, z, z, 0.0, 1.0)
-                res = math_sqrt(cd2d.natural_residual_2d(
-                    pb.n, *(pb.arrays[x] for x in ("ci", "cj", "nx", "ny", "dsx", "dsy", "rci", "rcj", "cn", "ct")),
-                    wk.Pn, wk.Pt, wk.mu, wk.v, wk.w, wk.hdot)) / scale
+                sweep.sweep(kernel, DIM[wk.v.shape[1]], 0, pb.n, 1, no_perm, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I,
+                            wk.cell, wk.mu, 1.0, wk.mu != 0.0)
+                res = math_sqrt(natural_residual(DIM[wk.v.shape[1]], pb.n, wk.C, wk.mu, wk.v, wk.w, wk.hdot)) / scale
                 if res <= target:
                     its = it
                     break
-            r_c = np.stack([wk.Pn, wk.Pt], 1).ravel()
+            r_c = wk.r()
             res_c = natural_map_residual(prob["W"], prob["q"], prob["mu"], r_c)
             t_c = bs.time_fixed_iterations(pb, "forward", its, repeats=a.repeats) if its else float("nan")
-            pn_max = float(np.max(sol["r"][0::2])) or 1.0
+            pn_max = float(np.max(sol["r"][0::prob["dim"]])) or 1.0
             diff = float(np.max(np.abs(r_c - sol["r"]))) / pn_max
             row = dict(problem=k, contacts=pb.n, siconos_tol=tol, siconos_info=int(sol["info"]),
                        siconos_iterations=int(sol["iterations"]), siconos_time_s=float(sol["time_s"]),

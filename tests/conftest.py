@@ -45,3 +45,35 @@ def packed_state(tmp_path_factory):
 @pytest.fixture(scope="session")
 def packed_tilted(tmp_path_factory):
     return make_packed(tmp_path_factory.mktemp("packed_tilted"), tilt=0.47)
+
+
+def make_packed3d(out, n=160, mu=0.3):
+    """A jammed 3D packing (polydisperse spheres) at p = 1e4 Pa from a compression of a gas by stress on the
+    diagonal, the off-diagonal components held at zero rate, so that h stays diagonal: (case, state, folder)."""
+    from cdsim.config import case_from_dict
+    from cdsim.io.checkpoint import load_state
+    from cdsim.run import run_case
+
+    comps = {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "zz": {"stress": 1e4},
+             "xy": {"strain_rate": 0.0}, "xz": {"strain_rate": 0.0}, "yz": {"strain_rate": 0.0}}
+    d = case_dict(
+        simulation={"dimension": 3, "dt": 1e-4, "seed": 5},
+        particles={"count": n, "density": 2600.0,
+                   "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
+        contact={"friction": mu},
+        solver={"tolerance": 1e-5, "max_iterations": 5000},
+        output={"log_every": 10},
+        stages=[{"name": "compress", "until": {"equilibrium": True, "max_time": 1.0, "kinetic_tolerance": 1e-8},
+                 "control": comps}],
+    )
+    d["cell"] = {"packing_fraction": 0.3}
+    case = case_from_dict(d)
+    res = run_case(case, out)
+    assert res.exit_code == 0, res.message
+    st, _ = load_state(out / "checkpoint.h5")
+    return case, st, out
+
+
+@pytest.fixture(scope="session")
+def packed3d(tmp_path_factory):
+    return make_packed3d(tmp_path_factory.mktemp("packed3d"))

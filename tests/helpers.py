@@ -9,6 +9,7 @@ import numpy as np
 from cdsim.config import case_from_dict
 from cdsim.control import CellControl
 from cdsim.initial import state_from_arrays
+from cdsim.state import CellBody, Contacts
 from cdsim.step import Stepper
 
 STRAIN0 = {"xx": {"strain_rate": 0.0}, "yy": {"strain_rate": 0.0}, "xy": {"strain_rate": 0.0}}
@@ -36,6 +37,23 @@ def make_case(**sections):
     return case_from_dict(case_dict(**sections))
 
 
+STRAIN0_3D = {c: {"strain_rate": 0.0} for c in ("xx", "yy", "zz", "xy", "xz", "yz")}
+
+
+def make_case3(**sections):
+    """A valid 3D case (two mono spheres in a 10^3 cube, strain-controlled at rest) with sections merged."""
+    base = case_dict(simulation={"dimension": 3}, cell={"h": (10.0 * np.eye(3)).tolist()},
+                     stages=[{"until": {"steps": 1}, "control": copy.deepcopy(STRAIN0_3D)}])
+    for k, v in sections.items():
+        base[k] = {**base[k], **v} if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    return case_from_dict(base)
+
+
+def two_spheres(x1, x2, v1, v2, r1=0.5, r2=0.5, L=10.0, density=1.0, w=None):
+    return state_from_arrays(np.array([x1, x2], float), [r1, r2], np.diag([L, L, L]), density,
+                             velocities=np.array([v1, v2], float), angular_velocities=w)
+
+
 def stepper_for(case, st, stage: int = 0, cell_mass: float | None = None, max_rate: float = 1e12):
     stp = Stepper(case, st)
     mass = cell_mass if cell_mass is not None else (st.cell_mass or 1.0)
@@ -54,4 +72,42 @@ def momentum(st):
 
 
 def energy_total(st):
-    return float(0.5 * (st.mass * (st.v ** 2).sum(1)).sum() + 0.5 * (st.inertia * st.w ** 2).sum())
+    return float(0.5 * (st.mass * (st.v ** 2).sum(1)).sum() + 0.5 * (st.inertia * (st.w ** 2).sum(1)).sum())
+
+
+def empty_cell(dim: int) -> CellBody:
+    """A cell that is no body of the sweep (every component strain-controlled, at rest)."""
+    z = np.zeros((dim, dim))
+    return CellBody(z.copy(), z.copy(), np.full((dim, dim), np.inf), np.zeros((0, 2), np.int64), z.copy(), 0.0)
+
+
+def hand_contacts(ci, cj, normals, ri, rj, inv_m, inv_I, targets=None, tangents=None) -> Contacts:
+    """Contacts built by hand (no cell coupling, ds = 0): frames from the normals (tangent z x n in 2D; in 3D
+    the given t1 or the deterministic one of the narrow phase), exact local W from the masses."""
+    from cdsim.core.contact import DIM, set_frame
+
+    normals = np.atleast_2d(np.asarray(normals, float))
+    k, d = normals.shape
+    C = Contacts.allocate(d, k, False)
+    C.i[:] = ci
+    C.j[:] = cj
+    C.ri[:] = ri
+    C.rj[:] = rj
+    for c in range(k):
+        prev = np.zeros(d) if tangents is None else np.asarray(tangents[c], float)
+        set_frame(DIM[d], C.frame, c, normals[c], 1.0, prev)
+        i, j = C.i[c], C.j[c]
+        wnn = inv_m[i] + inv_m[j]
+        C.wn[c] = 1.0 / wnn
+        C.wt[c] = 1.0 / (wnn + C.ri[c] ** 2 * inv_I[i] + C.rj[c] ** 2 * inv_I[j])
+    if targets is not None:
+        C.target[:] = targets
+    return C
+
+
+def solve_hand(C: Contacts, v, w, inv_m, inv_I, mu, tol=1e-14, max_it=100, use_max=False, kernel=None):
+    from cdsim import phases
+
+    n = C.i.shape[0]
+    return phases.solve(n, C, v, w, np.asarray(inv_m, float), np.asarray(inv_I, float), empty_cell(v.shape[1]), mu,
+                        tol, 1, max_it, use_max, kernel=kernel)

@@ -120,7 +120,7 @@ def test_energy_bookkeeping(packed_state, tmp_path, which):
         # kinetic energies at the stage start: grains (translation + rotation) and the cell's
         # stress-controlled components, from the packed state or the last row of the previous stage
         if stage == 0:
-            ke0 = 0.5 * float((s0.mass * (s0.v ** 2).sum(1)).sum() + (s0.inertia * s0.w ** 2).sum())
+            ke0 = 0.5 * float((s0.mass * (s0.v ** 2).sum(1)).sum() + (s0.inertia * (s0.w ** 2).sum(1)).sum())
             hd = {"xx": s0.hdot[0, 0], "yy": s0.hdot[1, 1], "xy": s0.hdot[0, 1]}
         else:
             prev = log[log["stage_index"] == stage - 1].iloc[-1]

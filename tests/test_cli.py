@@ -132,3 +132,18 @@ def test_existing_run_folder_is_not_overwritten(demo_run):
     r = runner.invoke(app, ["run", str(ROOT / "configs" / "demo.toml"), "-o", str(demo_run), "--quiet"])
     assert r.exit_code == 2 and "--overwrite" in r.output
     assert (demo_run / "log.csv").read_bytes() == before
+
+
+def test_run_path_does_not_import_the_benchmarks():
+    """The benchmark modules (and the Siconos export) stay out of the import path of `cdsim run`: the CLI imports
+    them inside the bench commands only (a fresh interpreter, so that other tests' imports do not count)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, cdsim.cli, cdsim.run, cdsim.step, cdsim.phases; "
+            "print(','.join(m for m in sys.modules if m.startswith(('cdsim.bench', 'cdsim.export_fc'))))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == ""
+    r = runner.invoke(app, ["run", "--help"])
+    assert r.exit_code == 0

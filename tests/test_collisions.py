@@ -67,20 +67,20 @@ def test_oblique_impact_spin(e_n, e_t, mu):
     st = two_disks(x1, x2, [0, 0], [0, 0], r1=r1, r2=r2, w=np.array([w1, w2]))
     v1, v2 = zero_momentum([-1.2, 0.2], *st.mass)
     st.v[0], st.v[1] = v1, v2
-    L0 = (st.inertia * st.w).sum() + sum(cross2(x, st.mass[k] * st.v[k]) for k, x in enumerate([x1, x2]))
+    L0 = (st.inertia * st.w[:, 2]).sum() + sum(cross2(x, st.mass[k] * st.v[k]) for k, x in enumerate([x1, x2]))
     exp = impact_solution(v1, v2, w1, w2, n, *st.mass, *st.inertia, r1, r2, e_n, e_t, mu)
     stp = stepper_for(case, st)
     stp.step(st)
     np.testing.assert_allclose(st.v[0], exp[0], rtol=1e-10, atol=1e-13)
     np.testing.assert_allclose(st.v[1], exp[1], rtol=1e-10, atol=1e-13)
-    np.testing.assert_allclose(st.w, [exp[2], exp[3]], rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(st.w[:, 2], [exp[2], exp[3]], rtol=1e-10, atol=1e-13)
     # angular momentum about the origin is conserved by the impact (positions at the impact instant)
-    L1 = (st.inertia * st.w).sum() + sum(cross2(x, st.mass[k] * st.v[k]) for k, x in enumerate([x1, x2]))
+    L1 = (st.inertia * st.w[:, 2]).sum() + sum(cross2(x, st.mass[k] * st.v[k]) for k, x in enumerate([x1, x2]))
     assert L1 == pytest.approx(L0, rel=1e-12, abs=1e-14)
     if mu == 10.0:  # sticking: tangential contact-point velocity reversed by e_t exactly
         t = np.array([-n[1], n[0]])
         ut0 = (v2 - v1) @ t - (r1 * w1 + r2 * w2)
-        ut1 = (st.v[1] - st.v[0]) @ t - (r1 * st.w[0] + r2 * st.w[1])
+        ut1 = (st.v[1] - st.v[0]) @ t - (r1 * st.w[0, 2] + r2 * st.w[1, 2])
         assert ut1 == pytest.approx(-e_t * ut0, rel=1e-10, abs=1e-13)
 
 

@@ -98,8 +98,9 @@ def test_warm_start_transfer_by_key():
     old.pi[:3] = [0, 1, 2]
     old.pj[:3] = [5, 6, 7]
     old.shift[:3] = [[0, 0], [1, -1], [0, 1]]
-    old.Pn[:3] = [1.0, 2.0, 3.0]
-    old.Pt[:3] = [0.1, 0.2, 0.3]
+    old.P[:3, 0] = [1.0, 2.0, 3.0]
+    old.P[:3, 1] = [0.1, 0.2, 0.3]
+    old.tangent[:3] = [[0.0, 1.0], [1.0, 0.0], [-1.0, 0.0]]
     old.n = 3
     new = PairList.empty(2, 8)
     new.pi[:4] = [2, 1, 1, 0]
@@ -107,7 +108,8 @@ def test_warm_start_transfer_by_key():
     new.shift[:4] = [[0, 1], [1, 0], [1, -1], [0, 0]]
     new.n = 4
     assert transfer_warm_start(old, new, 10) == 3
-    np.testing.assert_array_equal(new.Pn[:4], [3.0, 0.0, 2.0, 1.0])
-    np.testing.assert_array_equal(new.Pt[:4], [0.3, 0.0, 0.2, 0.1])
+    np.testing.assert_array_equal(new.P[:4, 0], [3.0, 0.0, 2.0, 1.0])
+    np.testing.assert_array_equal(new.P[:4, 1], [0.3, 0.0, 0.2, 0.1])
+    np.testing.assert_array_equal(new.tangent[:4], [[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
     k = pair_keys(new.pi[:4], new.pj[:4], new.shift[:4], 10)
     assert len(set(k.tolist())) == 4

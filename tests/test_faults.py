@@ -101,7 +101,7 @@ def assert_same_snapshots(a: Path, b: Path) -> None:
 def state_arrays(path: Path) -> dict:
     st, attrs = load_state(path)
     out = {k: getattr(st, k) for k in ("s", "v", "w", "h", "hdot", "image", "disp", "h_ref", "T_acc")}
-    out.update({f"pairs.{k}": getattr(st.pairs, k)[: st.pairs.n] for k in ("pi", "pj", "shift", "Pn", "Pt")})
+    out.update({f"pairs.{k}": getattr(st.pairs, k)[: st.pairs.n] for k in ("pi", "pj", "shift", "P", "tangent")})
     out.update({f"scalar.{k}": getattr(st, k) for k in ("step", "time", "stage", "dt_prev", "n_remaps",
                                                         "n_rebuilds", "eq_hold", "ke_stage0", "stage_time")})
     out.update({f"energy_run.{k}": v for k, v in st.energy_run.as_dict().items()})
@@ -214,7 +214,7 @@ def test_bad_input_missing_required_keys(tmp_path):
     ('particles.radius={distribution="lognormal", median=1e-3, sigma=0.01, min=1e-3, max=1.0000001e-3}',
      "particles.radius", "keep too little of the distribution"),
     ("solver.min_iterations=50", "solver", "min_iterations must be <= max_iterations"),
-    ("simulation.dimension=3", "simulation.dimension", "not available"),
+    ("simulation.dimension=4", "simulation.dimension", "must be 2 or 3"),
 ])
 def test_bad_input_impossible_value(demo, override, key, rule):
     assert_bad_input(*cli("validate", demo, "--set", override), f"error: {key}: ", rule)

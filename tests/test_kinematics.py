@@ -76,9 +76,8 @@ def test_galilean_boost_changes_no_force(packed_state):
     ra, rb = sa.step(a), sb.step(b)
     n = ra.n_active
     assert n == rb.n_active and n > 100
-    scale = sa.Pn[:n].max()
-    np.testing.assert_allclose(sb.Pn[:n], sa.Pn[:n], rtol=0, atol=1e-9 * scale)
-    np.testing.assert_allclose(sb.Pt[:n], sa.Pt[:n], rtol=0, atol=1e-9 * scale)
+    scale = sa.contacts.P[:n, 0].max()
+    np.testing.assert_allclose(sb.contacts.P[:n], sa.contacts.P[:n], rtol=0, atol=1e-9 * scale)
     np.testing.assert_allclose(rb.sigma, ra.sigma, rtol=1e-8)
 
 

@@ -177,6 +177,33 @@ def test_cell_corners_and_edges(tmp_path):
     assert {frozenset(e) for e in edges.tolist()} == {frozenset(e) for e in ([0, 1], [1, 2], [2, 3], [3, 0])}
 
 
+def test_cell_corners_and_edges_3d(tmp_path):
+    """3D: the 8 corners of the parallelepiped spanned by the columns of a tilted h, and its 12 edges,
+    4 along each basis vector; the .xdmf cell grid has 8 points and 12 lines; h is its Grid attribute."""
+    h = np.array([[2.0, 0.5, -0.3], [0.0, 1.5, 0.4], [0.0, 0.0, 1.2]])
+    fr = random_frame(np.random.default_rng(1), 3, 5, 2, 0, 0.0)
+    fr["h"] = h
+    with SnapshotWriter(tmp_path, 3) as w:
+        w.write(**fr)
+    with h5py.File(tmp_path / "snapshots.d" / "frame_000000.h5", "r") as f:
+        corners = f["cell/points"][()]
+        edges = f["cell/connectivity"][()]
+        np.testing.assert_array_equal(f["cell/h"][()], h)
+    a1, a2, a3 = h[:, 0], h[:, 1], h[:, 2]
+    want = np.array([0 * a1, a1, a1 + a2, a2, a2 + a3, a1 + a2 + a3, a1 + a3, a3])  # Gray code order
+    np.testing.assert_allclose(corners, want, rtol=0, atol=1e-15)
+    assert edges.shape == (12, 2) and len({frozenset(e) for e in edges.tolist()}) == 12
+    along = [corners[b] - corners[a] for a, b in edges]
+    for col in (a1, a2, a3):  # every edge is +- one basis vector, 4 edges per basis vector
+        assert sum(np.allclose(v, col) or np.allclose(v, -col) for v in along) == 4
+    (el,) = xdmf_frames(tmp_path / "snapshots.xdmf")
+    cell = el.find("Grid[@Name='cell']")
+    assert cell.find("Topology").get("NumberOfElements") == "12"
+    assert cell.find("Topology").get("NodesPerElement") == "2"
+    assert cell.find("Geometry/DataItem").get("Dimensions") == "8 3"
+    assert cell.find("Attribute[@Name='h']/DataItem").get("Dimensions") == "3 3"
+
+
 # --------------------------------------------------------------------------- 2. meshio
 
 
@@ -238,9 +265,10 @@ def test_meshio_reads_every_frame(tmp_path, dim):
         np.testing.assert_allclose(m.points[1, :dim], w["h"][:, 0], rtol=0, atol=1e-15)  # corner a1
 
 
-def test_xdmf_structure(tmp_path):
+@pytest.mark.parametrize("dim", [2, 3])
+def test_xdmf_structure(tmp_path, dim):
     """What ParaView 5.11 needs (architecture notes), checked without ParaView."""
-    write_series(tmp_path, 2, ncs=[3, 0])
+    write_series(tmp_path, dim, ncs=[3, 0])
     text = (tmp_path / "snapshots.xdmf").read_text()
     assert "HyperSlab" not in text
     root = ET.fromstring(text)
@@ -253,6 +281,16 @@ def test_xdmf_structure(tmp_path):
                 assert topo.get("NodesPerElement") == "2"
         assert el.find("Grid[@Name='particles']/Topology").get("TopologyType") == "Polyvertex"
         assert el.find("Grid[@Name='cell']/Attribute[@Name='h']").get("Center") == "Grid"
+        assert {g.find("Geometry").get("GeometryType") for g in el.findall("Grid")} == {"XYZ"}
+        assert el.find("Grid[@Name='particles']/Attribute[@Name='radius']").get("Center") == "Node"
+        contacts = el.find("Grid[@Name='contacts']")
+        names = [a.get("Name") for a in contacts.findall("Attribute")]
+        # the same cell arrays with and without contacts (the placeholder); 3D adds the unit normal
+        assert names == ["normal_force", "tangential_force", "particle_i", "particle_j"] + (["normal"] if dim == 3
+                                                                                           else [])
+        tan = contacts.find("Attribute[@Name='tangential_force']")
+        assert tan.get("AttributeType") == ("Scalar" if dim == 2 else "Vector")
+        assert tan.find("DataItem").get("Dimensions").split()[1:] == ([] if dim == 2 else ["3"])
     for di in root.iter("DataItem"):
         assert di.get("DataType") in ("Float", "Int") and di.get("Precision") == "8"
         assert di.get("NumberType") is None  # meshio rejects DataType and NumberType together
@@ -304,7 +342,7 @@ def test_paraview_reads_series(tmp_path, dim):
         "--point-arrays",
         "radius,velocity,angular_velocity,id",
         "--cell-arrays",
-        "normal_force,tangential_force",
+        "normal_force,tangential_force,particle_i,particle_j" + (",normal" if dim == 3 else ""),
         "--expect-steps",
         "3",
         "--expect-moving",
@@ -509,7 +547,7 @@ def test_shapes_2d_3d(tmp_path, dim):
 
     # the wrong dimension's shapes are rejected, not silently reshaped
     bad = random_frame(np.random.default_rng(5), dim, n, nc, 10, 1.0)
-    bad["angular_velocity"] = np.zeros((n, 3) if dim == 2 else (n,))
+    bad["angular_velocity"] = np.zeros((n, 2) if dim == 2 else (n,))
     with (
         SnapshotWriter(tmp_path, dim, resume_after_step=0) as w,
         pytest.raises(ValueError, match="angular_velocity"),
@@ -522,3 +560,70 @@ def test_shapes_2d_3d(tmp_path, dim):
         pytest.raises(ValueError, match="tangential"),
     ):
         w.write(**bad)
+
+
+def test_2d_angular_velocity_as_n_by_3_writes_the_same_files(tmp_path):
+    """The solver's fixed-rank (N, 3) angular velocity (only z used in 2D) gives the very files that the
+    (N,) rotation about z gives: the 2D layout does not change."""
+    fr = random_frame(np.random.default_rng(2), 2, 30, 4, 0, 0.0)
+    fr3 = dict(fr, angular_velocity=np.c_[np.zeros((30, 2)), fr["angular_velocity"]])
+    for name, frame in (("scalar", fr), ("vector", fr3)):
+        (tmp_path / name).mkdir()
+        with SnapshotWriter(tmp_path / name, 2) as w:
+            w.write(**frame)
+    for rel in ("snapshots.xdmf", "snapshots.h5", "snapshots.d/frame_000000.h5"):
+        assert (tmp_path / "scalar" / rel).read_bytes() == (tmp_path / "vector" / rel).read_bytes(), rel
+    (got,) = read_snapshots(tmp_path / "vector")
+    np.testing.assert_array_equal(got["angular_velocity"], fr["angular_velocity"])
+    assert "normal" not in got
+
+
+# the datasets of a frame file: the 2D list is the format as it was before 3D (a user-facing contract)
+FRAME_DATASETS_2D = {
+    "particles/position", "particles/radius", "particles/velocity", "particles/angular_velocity", "particles/id",
+    "particles/connectivity", "particles/mass", "contacts/points", "contacts/connectivity", "contacts/normal_force",
+    "contacts/tangential_force", "contacts/particle_i", "contacts/particle_j", "cell/points", "cell/connectivity",
+    "cell/h", "cell/hdot",
+}
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_frame_datasets_and_3d_normals(tmp_path, dim):
+    n, nc = 40, 9
+    fr = random_frame(np.random.default_rng(4), dim, n, nc, 0, 0.0)
+    fr["contact_b"][0] = fr["contact_a"][0]  # a zero-length segment: its normal is 0, not NaN
+    fr.update(mass=np.full(n, 2.5), hdot=0.1 * np.eye(dim))
+    with SnapshotWriter(tmp_path, dim) as w:
+        w.write(**fr)
+    names = set()
+    with h5py.File(tmp_path / "snapshots.d" / "frame_000000.h5", "r") as f:
+        f.visititems(lambda name, obj: names.add(name) if isinstance(obj, h5py.Dataset) else None)
+        assert dict(f.attrs)["dim"] == dim
+    assert names == FRAME_DATASETS_2D | ({"contacts/normal"} if dim == 3 else set())
+    (got,) = read_snapshots(tmp_path)
+    assert_frame_equal(got, fr)
+    np.testing.assert_array_equal(got["mass"], fr["mass"])
+    np.testing.assert_array_equal(got["hdot"], fr["hdot"])
+    if dim == 3:
+        branch = fr["contact_b"] - fr["contact_a"]
+        want = branch / np.maximum(np.linalg.norm(branch, axis=1), 1e-300)[:, None]
+        np.testing.assert_allclose(got["normal"], want, rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(got["normal"][0], 0.0)
+        np.testing.assert_allclose(np.linalg.norm(got["normal"][1:], axis=1), 1.0, rtol=1e-14)
+    else:
+        assert "normal" not in got
+
+
+def test_3d_frame_round_trip_through_read_frame(tmp_path):
+    """Spheres: positions, velocities, rotations, world-frame tangential forces and the cell come back
+    exactly through read_frame, with their 3D shapes; a frame without contacts keeps nc = 0."""
+    from cdsim.io.snapshots import read_frame
+
+    frames = write_series(tmp_path, 3, ncs=[6, 0])
+    for k, want in enumerate(frames):
+        got = read_frame(tmp_path / "snapshots.d" / f"frame_{k:06d}.h5", 3)
+        assert_frame_equal(got, want)
+        nc = len(want["normal_force"])
+        assert got["positions"].shape == got["velocity"].shape == got["angular_velocity"].shape == (50, 3)
+        assert got["tangential_force"].shape == got["normal"].shape == (nc, 3)
+        assert got["contact_a"].shape == (nc, 3) and got["h"].shape == (3, 3)

@@ -123,7 +123,7 @@ def remap_pair_shifts(npairs, pi, pj, pshift, Tinv, wraps):
 def kinetic_sums(v, w, mass, inertia, K):
     """K (d, d) <- sum m (v - V)(x)(v - V) about the centre-of-mass velocity V (Galilean invariant: the
     kinetic stress is that of the peculiar velocities). Returns (translational KE about V, rotational KE,
-    total mass, largest speed relative to V). w is (N,) in 2D (about z) or (N, 3) in 3D."""
+    total mass, largest speed relative to V). w is (N, 3) (2D: only w[:, 2], about z)."""
     N, d = v.shape
     mtot = 0.0
     V = np.zeros(d)
@@ -151,16 +151,12 @@ def kinetic_sums(v, w, mass, inertia, K):
         ke_t += 0.5 * m * sp
         if sp > vmax:
             vmax = sp
+    # w (N, 3) in both dimensions; summed component by component, so that a 2D run (w_x = w_y = 0) adds
+    # exactly 0.5 I w_z w_z per grain
     ke_r = 0.0
-    if w.ndim == 1:
-        for i in range(N):
-            ke_r += 0.5 * inertia[i] * w[i] * w[i]
-    else:
-        for i in range(N):
-            acc = 0.0
-            for a in range(w.shape[1]):
-                acc += w[i, a] * w[i, a]
-            ke_r += 0.5 * inertia[i] * acc
+    for i in range(N):
+        for a in range(3):
+            ke_r += 0.5 * inertia[i] * w[i, a] * w[i, a]
     return ke_t, ke_r, mtot, math.sqrt(vmax)
 
 
@@ -213,15 +209,8 @@ def delta_kinetic(v1, w1, v0, w0, mass, inertia):
             x = v1[i, a] - v0[i, a]
             sq += x * x
         acc += 0.5 * mass[i] * sq
-    if w1.ndim == 1:
-        for i in range(N):
-            x = w1[i] - w0[i]
+    for i in range(N):
+        for a in range(3):
+            x = w1[i, a] - w0[i, a]
             acc += 0.5 * inertia[i] * x * x
-    else:
-        for i in range(N):
-            sq = 0.0
-            for a in range(w1.shape[1]):
-                x = w1[i, a] - w0[i, a]
-                sq += x * x
-            acc += 0.5 * inertia[i] * sq
     return acc

@@ -17,10 +17,11 @@ import h5py
 import numpy as np
 
 from cdsim import __version__
-from cdsim.state import Energy, PairList, SimState
+from cdsim.state import Energy, PairList, SimState, angular_array
 
 FORMAT = "cdsim-state"
-FORMAT_VERSION = 1
+#: 2: pairs carry P (cap, d) and tangent (cap, d), w is (N, 3) in 2D too; format 1 files are still read
+FORMAT_VERSION = 2
 _PARTICLE_FIELDS = ("s", "v", "w", "radius", "mass", "inertia", "ids", "image", "disp")
 _CELL_FIELDS = ("h", "hdot", "T_acc", "h0_run", "h0_stage", "h_ref")
 _SCALARS = ("cell_mass", "step", "time", "stage", "stage_step", "stage_time", "dt_prev", "n_remaps",
@@ -53,7 +54,7 @@ def save_state(st: SimState, path: str | os.PathLike, case_toml: str = "", extra
         p = st.pairs
         g.attrs["n"] = p.n
         g.attrs["margin"] = p.margin
-        for k in ("pi", "pj", "shift", "Pn", "Pt"):
+        for k in ("pi", "pj", "shift", "P", "tangent"):
             g.create_dataset(k, data=getattr(p, k)[: p.n])
         for name, en in (("energy_run", st.energy_run), ("energy_stage", st.energy_stage)):
             g = f.create_group(name)
@@ -95,8 +96,8 @@ def load_state(path: str | os.PathLike) -> tuple[SimState, dict]:
             ver = int(f.attrs.get("format_version", -1))
         except (TypeError, ValueError):
             ver = -1
-        if ver != FORMAT_VERSION:
-            raise NotAStateError(f"{path}: cdsim state format {ver}, this cdsim reads {FORMAT_VERSION}")
+        if ver not in (1, FORMAT_VERSION):
+            raise NotAStateError(f"{path}: cdsim state format {ver}, this cdsim reads 1 and {FORMAT_VERSION}")
         try:
             dim = int(f.attrs["dim"])
             kw = {k: np.array(f["particles"][k]) for k in _PARTICLE_FIELDS}
@@ -104,8 +105,14 @@ def load_state(path: str | os.PathLike) -> tuple[SimState, dict]:
             g = f["pairs"]
             n = int(g.attrs["n"])
             pl = PairList.empty(dim, max(n, 16))
-            for k in ("pi", "pj", "shift", "Pn", "Pt"):
+            for k in ("pi", "pj", "shift"):
                 getattr(pl, k)[:n] = np.array(g[k])
+            if ver == 1:  # 2D: Pn (n,), Pt (n,); the tangent z x n is rebuilt by the narrow phase
+                pl.P[:n, 0] = np.array(g["Pn"])
+                pl.P[:n, 1] = np.array(g["Pt"])
+            else:
+                pl.P[:n] = np.array(g["P"])
+                pl.tangent[:n] = np.array(g["tangent"])
             pl.n = n
             pl.margin = float(g.attrs["margin"])
             scal = {}
@@ -124,5 +131,6 @@ def load_state(path: str | os.PathLike) -> tuple[SimState, dict]:
             raise NotAStateError(f"{path}: damaged cdsim state ({e.__class__.__name__}: {e})") from None
     for k in ("step", "stage", "stage_step", "n_remaps", "n_rebuilds", "eq_hold"):
         scal[k] = int(scal[k])
+    kw["w"] = angular_array(kw["w"], kw["radius"].shape[0])
     st = SimState(dim=dim, pairs=pl, energy_run=ens["energy_run"], energy_stage=ens["energy_stage"], **kw, **scal)
     return st, attrs

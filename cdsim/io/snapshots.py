@@ -17,21 +17,30 @@ Layout of the snapshot files in a run folder (a user-facing contract; ``FORMAT_V
   ``n_particles`` (N), ``n_contacts`` (nc).
 - ``/particles``: ``position`` (N, 3) real-space centres (z = 0 in 2D; ParaView wants 3
   components), ``radius`` (N,), ``velocity`` (N, 3) (fluctuating velocity as given to the
-  writer; z = 0 in 2D), ``angular_velocity`` (N, 3) (``(0, 0, w)`` in 2D), ``id`` (N,) int64,
-  ``connectivity`` (N, 1) int64 = 0..N-1 (the Polyvertex topology of the XDMF grid).
+  writer; z = 0 in 2D), ``angular_velocity`` (N, 3) (``(0, 0, w)`` in 2D: only the z component
+  is kept), ``id`` (N,) int64, ``mass`` (N,) when given [kg; kg/m in 2D], ``connectivity`` (N, 1)
+  int64 = 0..N-1 (the Polyvertex topology of the XDMF grid). The particles are points with
+  ``radius`` as point data: ParaView's Glyph filter with a Sphere of radius 0.5, scale array
+  ``radius`` and scale factor 2 draws every grain at its true size, disks and spheres alike.
 - ``/contacts``: ``points`` (2 nc, 3), the two end points of each contact line interleaved
   (row 2c = centre of particle i, row 2c+1 = centre of i + branch vector, i.e. the centre of
   j's periodic image: a contact across the boundary is a short segment sticking out of the cell),
   ``connectivity`` (nc, 2) int64 = [[0, 1], [2, 3], ...], ``normal_force`` (nc,),
   ``tangential_force`` (nc,) in 2D / (nc, 3) in 3D, ``particle_i``, ``particle_j`` (nc,) int64
-  particle ids. nc may be 0 (all datasets then have a zero-length first axis). Forces are those
-  that i exerts on j [N; per unit thickness in 2D], averaged over the step: normal along
-  n = (b - a)/|b - a| (repulsive > 0), tangential along t = (-n_y, n_x) in 2D. cdsim runs store the
-  force-bearing contacts (normal_force > 0) only.
-- ``/cell``: ``points`` (2^d, 3) the cell corners (z = 0 in 2D), ordered in Gray code so that in
-  2D they are 0, a1, a1 + a2, a2; ``connectivity`` (d 2^(d-1), 2) int64, the cell edges;
-  ``h`` (d, d) the cell matrix whose COLUMNS are the basis vectors a_1..a_d; ``hdot`` (d, d) its
-  velocity (when given; cdsim runs always do): the affine velocity of a point r is hdot h^-1 r.
+  particle ids; 3D only: ``normal`` (nc, 3), the unit contact normal n (for glyphing: arrows
+  along n, or along ``normal_force * normal``). nc may be 0 (all datasets then have a zero-length
+  first axis). Forces are those that i exerts on j [N; per unit thickness in 2D], averaged over
+  the step: normal along n = (b - a)/|b - a| (repulsive > 0; a zero-length segment gets n = 0);
+  tangential: 2D the scalar component along t = (-n_y, n_x), 3D the tangential force vector
+  itself in world coordinates (x, y, z; perpendicular to n), so that the total force is
+  ``normal_force * n + tangential_force`` in 3D. cdsim runs store the force-bearing contacts
+  (normal_force > 0) only.
+- ``/cell``: ``points`` (2^d, 3) the cell corners (z = 0 in 2D), ordered in Gray code so that
+  they are 0, a1, a1 + a2, a2 in 2D and 0, a1, a1 + a2, a2, a2 + a3, a1 + a2 + a3, a1 + a3, a3
+  in 3D (the parallelepiped spanned by the columns of h); ``connectivity`` (d 2^(d-1), 2) int64,
+  the cell edges (4 in 2D, 12 in 3D); ``h`` (d, d) the cell matrix whose COLUMNS are the basis
+  vectors a_1..a_d; ``hdot`` (d, d) its velocity (when given; cdsim runs always do): the affine
+  velocity of a point r is hdot h^-1 r.
 - All floats are float64, all integers int64.
 
 ``snapshots.h5`` (the master)
@@ -46,9 +55,10 @@ Layout of the snapshot files in a run folder (a user-facing contract; ``FORMAT_V
 ``snapshots.xdmf`` (the ParaView index)
 
 One Temporal collection; each frame is a Spatial collection of three Uniform grids, in this
-order: ``particles`` (Polyvertex; point data ``radius``, ``velocity``, ``angular_velocity``,
-``id``), ``contacts`` (Polyline with ``NodesPerElement="2"``; cell data ``normal_force``,
-``tangential_force``, ``particle_i``, ``particle_j``) and ``cell`` (its edges as Polyline with
+order: ``particles`` (Polyvertex, GeometryType XYZ; point data ``radius``, ``velocity``,
+``angular_velocity``, ``id``, ``mass``), ``contacts`` (Polyline with ``NodesPerElement="2"``; cell data
+``normal_force``, ``tangential_force`` (Scalar in 2D, Vector in 3D), ``particle_i``, ``particle_j``,
+and in 3D ``normal`` (Vector)) and ``cell`` (its edges as Polyline with
 ``NodesPerElement="2"``; the matrix ``h`` as a Grid-centred attribute, which ParaView shows as
 field data ``h`` of d tuples of d components, tuple r = row r of h). Each grid carries its own
 ``<Time>``. Every array is its own HDF5 dataset (no HyperSlab), every DataItem states
@@ -57,12 +67,12 @@ run folder still opens. ParaView names the blocks differently per reader: select
 (0 particles, 1 contacts, 2 cell).
 
 A frame without contacts (nc = 0) is shown in the .xdmf as ONE zero-length placeholder line at
-the origin with ``normal_force`` = ``tangential_force`` = 0 and ``particle_i`` = ``particle_j`` = -1
-(inline data, marked by an XML comment); the frame file keeps the true nc = 0. ParaView 5.11
-cannot take an empty contacts grid: its Xdmf3 readers then drop the block's cell arrays, its
-XDMFReader drops the whole block (shifting the block indices) and empty inline data crash them.
-So in ParaView, count contacts with ``particle_i >= 0`` (e.g. a Threshold); from HDF5 (h5py,
-``read_snapshots``) nc is exact.
+the origin with ``normal_force`` = ``tangential_force`` = 0 (and ``normal`` = 0 in 3D) and
+``particle_i`` = ``particle_j`` = -1 (inline data, marked by an XML comment); the frame file keeps
+the true nc = 0. ParaView 5.11 cannot take an empty contacts grid: its Xdmf3 readers then drop
+the block's cell arrays, its XDMFReader drops the whole block (shifting the block indices) and
+empty inline data crash them. So in ParaView, count contacts with ``particle_i >= 0`` (e.g. a
+Threshold); from HDF5 (h5py, ``read_snapshots``) nc is exact.
 
 Crash safety: every file is written under a temporary name (``<name>.tmp``), fsync'ed, and moved
 into place with ``os.replace`` (atomic on POSIX): on ``write()`` the frame file first, then the
@@ -259,6 +269,12 @@ def _pad3(a: np.ndarray) -> np.ndarray:
     return out
 
 
+def _unit_rows(a: np.ndarray) -> np.ndarray:
+    """(n, d) rows over their lengths, padded to (n, 3); a zero row stays zero."""
+    length = np.linalg.norm(a, axis=1) if a.size else np.zeros(a.shape[0])
+    return _pad3(a / np.where(length > 0, length, 1.0)[:, None])
+
+
 def _cell_geometry(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Corners (2^d, d) and edges (d 2^(d-1), 2) int64 of the cell spanned by the columns of ``h``.
 
@@ -299,8 +315,8 @@ def _attribute(name: str, kind: str, center: str, dims, integer: bool, ref: str,
     )
 
 
-def _contacts_xml(f: str, nc: int, tangential: tuple[str, tuple[int, ...]], indent: str) -> str:
-    """Topology, geometry and cell data of a contacts grid with nc >= 1 lines."""
+def _contacts_xml(f: str, nc: int, tangential: tuple[str, tuple[int, ...]], indent: str, dim: int = 2) -> str:
+    """Topology, geometry and cell data of a contacts grid with nc >= 1 lines (3D: and ``normal``)."""
     return "".join(
         [
             f'{indent}<Topology TopologyType="Polyline" NumberOfElements="{nc}" NodesPerElement="2">\n',
@@ -321,6 +337,7 @@ def _contacts_xml(f: str, nc: int, tangential: tuple[str, tuple[int, ...]], inde
             ),
             _attribute("particle_i", "Scalar", "Cell", (nc,), True, f"{f}:/contacts/particle_i", indent),
             _attribute("particle_j", "Scalar", "Cell", (nc,), True, f"{f}:/contacts/particle_j", indent),
+            _attribute("normal", "Vector", "Cell", (nc, 3), False, f"{f}:/contacts/normal", indent) if dim == 3 else "",
         ]
     )
 
@@ -361,6 +378,7 @@ def _placeholder_contact_xml(dim: int, indent: str) -> str:
             inline("tangential_force", tangential[0], tangential[1], False, tangential[2]),
             inline("particle_i", "Scalar", "1", True, "-1"),
             inline("particle_j", "Scalar", "1", True, "-1"),
+            inline("normal", "Vector", "1 3", False, "0 0 0") if dim == 3 else "",
         ]
     )
 
@@ -395,7 +413,7 @@ def _frame_xml(frame: _Frame, dim: int) -> str:
         # contacts
         f'{i4}<Grid Name="contacts" GridType="Uniform">\n',
         f'{i5}<Time Value="{t}"/>\n',
-        _contacts_xml(f, nc, tangential, i5) if nc else _placeholder_contact_xml(dim, i5),
+        _contacts_xml(f, nc, tangential, i5, dim) if nc else _placeholder_contact_xml(dim, i5),
         f"{i4}</Grid>\n",
         # cell
         f'{i4}<Grid Name="cell" GridType="Uniform">\n',
@@ -489,12 +507,14 @@ class SnapshotWriter:
 
         Shapes (float64 unless said; N particles, nc contacts, nc may be 0, d = ``dim``):
         ``positions`` (N, d) real-space centres; ``radius`` (N,); ``velocity`` (N, d);
-        ``angular_velocity`` (N,) in 2D (about z) or (N, 3) in 3D; ``ids`` (N,) int;
-        ``contact_a``, ``contact_b`` (nc, d): the two end points of each contact line (centre of
-        i, and centre of i + branch vector = centre of j's periodic image); ``normal_force`` (nc,);
-        ``tangential_force`` (nc,) in 2D or (nc, 3) in 3D; ``particle_i``, ``particle_j`` (nc,)
-        int ids; ``h`` (d, d) cell matrix, columns = basis vectors; optional ``mass`` (N,) and
+        ``angular_velocity`` (N, 3) (in 2D only its z component is written; (N,), the rotation about z,
+        is accepted too); ``ids`` (N,) int; ``contact_a``, ``contact_b`` (nc, d): the two end points of
+        each contact line (centre of i, and centre of i + branch vector = centre of j's periodic image);
+        ``normal_force`` (nc,); ``tangential_force`` (nc,) in 2D (component along t = (-n_y, n_x)) or
+        (nc, 3) in 3D (the tangential force vector in world coordinates); ``particle_i``, ``particle_j``
+        (nc,) int ids; ``h`` (d, d) cell matrix, columns = basis vectors; optional ``mass`` (N,) and
         ``hdot`` (d, d) cell velocity (written when given). ``step`` must increase from frame to frame.
+        In 3D the frame also gets the contacts' unit normals, computed from the segments.
         """
         if self._closed:
             raise ValueError("write() on a closed SnapshotWriter")
@@ -515,7 +535,10 @@ class SnapshotWriter:
         vel = _as_array("velocity", velocity, (n, d))
         if d == 2:
             omega = np.zeros((n, 3))
-            omega[:, 2] = _as_array("angular_velocity", angular_velocity, (n,))
+            w = np.asarray(angular_velocity)
+            # (N, 3) with only z used (the solver's fixed-rank layout) or (N,): the file keeps (0, 0, w_z)
+            omega[:, 2] = _as_array("angular_velocity", w, (n, 3))[:, 2] if w.ndim == 2 else \
+                _as_array("angular_velocity", w, (n,))
         else:
             omega = _as_array("angular_velocity", angular_velocity, (n, 3))
         pid = _as_array("ids", ids, (n,), integer=True)
@@ -567,6 +590,8 @@ class SnapshotWriter:
             g["tangential_force"] = ft
             g["particle_i"] = ci
             g["particle_j"] = cj
+            if d == 3:
+                g["normal"] = _unit_rows(cb - ca)
             g = f.create_group("cell")
             g["points"] = _pad3(corners)
             g["connectivity"] = edges
@@ -751,10 +776,11 @@ def read_snapshots(run_dir: str | Path) -> list[dict]:
     """All frames of a run folder's series, in order, as listed by ``snapshots.h5``.
 
     Returns one dict per frame with ``step`` (int), ``time`` (float), ``stage`` (int) and the
-    arrays exactly as given to ``SnapshotWriter.write`` (same keys and shapes, float64/int64):
+    arrays as given to ``SnapshotWriter.write`` (same keys and shapes, float64/int64):
     ``positions`` (N, d), ``radius`` (N,), ``velocity`` (N, d), ``angular_velocity`` (N,) in 2D
-    or (N, 3) in 3D, ``ids`` (N,), ``contact_a``, ``contact_b`` (nc, d), ``normal_force`` (nc,),
-    ``tangential_force`` (nc,) in 2D or (nc, 3) in 3D, ``particle_i``, ``particle_j`` (nc,), ``h`` (d, d).
+    (the z component, whatever shape was given) or (N, 3) in 3D, ``ids`` (N,), ``contact_a``,
+    ``contact_b`` (nc, d), ``normal_force`` (nc,), ``tangential_force`` (nc,) in 2D or (nc, 3) in 3D,
+    ``particle_i``, ``particle_j`` (nc,), ``h`` (d, d); ``mass``, ``hdot`` when written; 3D: ``normal`` (nc, 3).
     """
     run_dir = Path(run_dir)
     listed = _read_master(run_dir / MASTER_NAME)
@@ -762,7 +788,8 @@ def read_snapshots(run_dir: str | Path) -> list[dict]:
 
 
 def read_frame(path: str | Path, dim: int) -> dict:
-    """One frame file as :func:`read_snapshots` gives it (with ``mass`` and ``hdot`` when the file has them)."""
+    """One frame file as :func:`read_snapshots` gives it (with ``mass`` and ``hdot`` when the file has them,
+    and in 3D the contacts' unit ``normal`` (nc, 3))."""
     d = dim
     with h5py.File(path, "r") as f:
         p, c = f["particles"], f["contacts"]
@@ -789,4 +816,6 @@ def read_frame(path: str | Path, dim: int) -> dict:
             out["mass"] = p["mass"][()]
         if "hdot" in f["cell"]:
             out["hdot"] = f["cell/hdot"][()]
+        if "normal" in c:
+            out["normal"] = c["normal"][()]
     return out

@@ -13,11 +13,27 @@ Definitions (also in docs/postprocessing.md):
   from x; then ``P(theta) = (1 + a cos 2(theta - theta_a)) / (2 pi)`` is the contact-orientation density
   to second order. The force-weighted tensor ``sum f_n n (x) n / sum f_n`` gives ``a_cn`` the same way
   (to first order the sum a + a_n of the fabric and normal-force anisotropies).
-- Rattlers (rule): a grain is a rattler when it has fewer than ``min_contacts`` = 2 force-bearing contacts
+  3D: eigenvalues F1 >= F2 >= F3, anisotropy ``a = (5/2) (F1 - F3)`` (over tr F = 1), principal direction
+  = F1's unit eigenvector. This is the second-order expansion of the orientation density on the unit
+  sphere, ``P(n) = (1 + a_ij n_i n_j) / (4 pi)`` with the deviatoric fabric ``a_ij = (15/2) (F_ij -
+  delta_ij / 3)`` (``deviator`` in the results); for an axisymmetric fabric about the axis e,
+  ``P(n) = (1 + a (3 (n.e)^2 - 1)) / (4 pi)`` with ``a = (5/2)(F1 - F3)``: 0 when isotropic, 5/2 for
+  contacts all along one axis. Sources: Ouadfel & Rothenburg, Mech. Mater. 33 (2001) 201;
+  Azema, Radjai & Dubois, Phys. Rev. E 87 (2013) 062203 (eq. 7); Radjai et al., Granular Matter 14
+  (2012) 259. The force-weighted a_cn uses the same formula.
+- Rattlers (rule): a grain is a rattler when it has fewer than ``min_contacts`` force-bearing contacts
   with non-rattler grains; rattlers are removed iteratively (a grain that loses its support when its
-  neighbour is removed becomes a rattler too) until nothing changes. A contact of a grain with its own
-  periodic image counts for that grain twice. ``z = 2 Nc / N`` (all grains, all contacts, as in log.csv);
-  ``z_nr = 2 Nc' / (N - N_r)`` with Nc' the contacts between non-rattlers.
+  neighbour is removed becomes a rattler too) until nothing changes. ``min_contacts`` defaults to
+  :func:`default_min_contacts`: d + 1 (3 in 2D, 4 in 3D) when the case is frictionless (contact.friction
+  = 0), as a frictionless grain needs d + 1 contacts to be held (the rule of frictionless jamming, e.g.
+  O'Hern et al., Phys. Rev. E 68 (2003) 011306); 2 otherwise (a frictional grain can be held by 2
+  opposite contacts; with 1 it carries no force), and 2 when the friction is unknown. The d + 1 rule
+  is not used on frictional packings because it is degenerate there: removed iteratively, it strips a
+  frictional 3D packing at z ~ 4 of every grain (300-sphere triaxial run, mu = 0.5, z = 4.1: 100 %
+  rattlers with < 4, 10 % and z_nr = 4.55 with < 2). ``cdsim analyze --min-contacts`` chooses another.
+  A contact of a grain with its own periodic image counts for that grain twice. ``z = 2 Nc / N`` (all
+  grains, all contacts, as in log.csv); ``z_nr = 2 Nc' / (N - N_r)`` with Nc' the contacts between
+  non-rattlers.
 - Forces: ``x = f_n / <f_n>`` over the force-bearing contacts. Tail above the mean:
   ``P(x) = A exp(beta (1 - x))`` for x > 1, fitted by maximum likelihood: ``x - 1`` of the n_tail
   contacts with x > 1 is exponential with rate beta, so ``beta = 1 / mean(x - 1)``, standard error
@@ -26,12 +42,22 @@ Definitions (also in docs/postprocessing.md):
   density histogram of all contacts. A least-squares fit of ln P over the histogram bins above the mean
   is reported too (``beta_lsq``), for comparison with papers that fit that way.
 - Contact stress ``sigma_c = (1/V) sum_c f (x) l`` with ``f = f_n n + f_t t``, ``t = (-n_y, n_x)`` (the
-  solver's tangent; f is the force of i on j), compression positive; plus the kinetic part
-  ``(1/V) sum m v (x) v`` with m from particles.density (2D: disks of unit thickness). ``p`` and ``q`` are
-  the project's (2D: q = (sigma_1 - sigma_2) / 2).
+  solver's tangent; f is the force of i on j) in 2D and ``f = f_n n + f_t`` (f_t the tangential force
+  vector of the snapshot, world frame) in 3D, compression positive; plus the kinetic part
+  ``(1/V) sum m v (x) v`` with m from particles.density (2D: disks of unit thickness, rho pi r^2; 3D:
+  spheres, rho 4/3 pi r^3). ``p = tr sigma / d``; 2D: ``q = (sigma_1 - sigma_2) / 2``; 3D: ``q = sqrt(3 J2)
+  = sqrt(3/2 s:s)``, s = sigma - p I (the von Mises / triaxial deviator: sigma_1 - sigma_3 under axisymmetric
+  stress). Packing fraction: sum pi r^2 / V in 2D, sum 4/3 pi r^3 / V in 3D.
+- Contact orientations, 3D: the density of u = |n . e| on [0, 1] for e = x, y, z and the principal fabric
+  direction; the second-order model for it is ``1 + a_ee (3 u^2 - 1) / 2`` with ``a_ee = (15/2)(e.F.e -
+  1/3)`` (the azimuthal average of P(n) above), so an isotropic fabric gives a flat density 1.
 - Velocity map (2D): every grain's fluctuating velocity ``v`` (stored in the snapshot; it is periodic) at
   its centre wrapped into the cell, ``r = h s`` with s in [0, 1)^2, and at the 8 periodic images
   ``r + m a_1 + n a_2`` (m, n in {-1, 0, 1}; a_1, a_2 the COLUMNS of h), with the same velocity.
+  3D: a SLICE, the mid-plane of the cell z = h_zz / 2 (s_3 = 1/2, parallel to the xy plane: a_1 and a_2
+  of the upper-triangular h lie in it), with the grains that it cuts (|z - h_zz/2| < r after wrapping)
+  at their cross-section radius sqrt(r^2 - (z - h_zz/2)^2) and their in-plane velocity (v_x, v_y), in
+  the cell's section and its 8 in-plane images ``r + m a_1 + n a_2``.
 """
 
 from __future__ import annotations
@@ -47,10 +73,18 @@ from cdsim.post.runfolder import RunFolder, json_clean
 
 __all__ = ["fabric_tensor", "find_rattlers", "coordination", "force_tail_fit", "force_pdf",
            "orientation_histogram", "velocity_map", "contact_stress", "analyze_frame", "analyze_run",
-           "RATTLER_RULE"]
+           "orientation_histogram_3d", "RATTLER_RULE", "RATTLER_MIN_CONTACTS", "Q_DEFINITION"]
 
 RATTLER_RULE = ("rattler: fewer than {m} force-bearing contacts (f_n > 0) with non-rattler grains, "
                 "removed iteratively until no grain changes")
+# default rattler thresholds (module docstring): frictional (or unknown friction), frictionless = d + 1
+RATTLER_MIN_CONTACTS = {"frictional": 2, "frictionless": {2: 3, 3: 4}}
+Q_DEFINITION = {2: "q = (sigma_1 - sigma_2) / 2", 3: "q = sqrt(3 J2) = sqrt(3/2 s:s), s = sigma - p I"}
+FABRIC_ANISOTROPY_DEFINITION = {
+    2: "a = 2 (l1 - l2) / (l1 + l2), l1 >= l2 the eigenvalues of F = <n (x) n>",
+    3: "a = (5/2) (F1 - F3) / tr F, F1 >= F2 >= F3 the eigenvalues of F = <n (x) n>; "
+       "P(n) = (1 + a_ij n_i n_j) / (4 pi), a_ij = (15/2)(F_ij - delta_ij/3) (Azema, Radjai & Dubois 2013)",
+}
 
 
 # ----------------------------------------------------------------------------- contacts of a frame
@@ -86,13 +120,19 @@ def frame_contacts(frame: dict) -> dict:
 
 # ----------------------------------------------------------------------------- fabric
 def fabric_tensor(normals: np.ndarray, weights: np.ndarray | None = None) -> dict:
-    """``F = sum w n (x) n / sum w`` (w = 1: the fabric tensor), its eigenvalues and (2D) anisotropy."""
+    """``F = sum w n (x) n / sum w`` (w = 1: the fabric tensor), its eigenvalues (descending) and anisotropy:
+    2D ``a = 2 (l1 - l2) / (l1 + l2)`` with ``direction_deg``; 3D ``a = (5/2)(F1 - F3)`` with ``direction``
+    (F1's unit eigenvector) and ``deviator`` ``(15/2)(F - I/3)`` (definitions and sources: module docstring)."""
     n = np.asarray(normals, dtype=float)
     d = n.shape[1] if n.ndim == 2 else 2
     if n.shape[0] == 0:
         nan = float("nan")
-        return {"tensor": np.full((d, d), nan).tolist(), "eigenvalues": [nan] * d, "anisotropy": nan,
-                "direction_deg": nan, "n": 0}
+        out = {"tensor": np.full((d, d), nan).tolist(), "eigenvalues": [nan] * d, "anisotropy": nan,
+               "direction_deg": nan, "n": 0}
+        if d == 3:
+            out.update(deviator=np.full((d, d), nan).tolist(), direction=[nan] * d,
+                       definition=FABRIC_ANISOTROPY_DEFINITION[3])
+        return out
     w = np.ones(len(n)) if weights is None else np.asarray(weights, dtype=float)
     F = np.einsum("c,ci,cj->ij", w, n, n) / w.sum()
     vals, vecs = np.linalg.eigh(F)
@@ -103,8 +143,15 @@ def fabric_tensor(normals: np.ndarray, weights: np.ndarray | None = None) -> dic
         out["anisotropy"] = float(2.0 * (vals[0] - vals[1]) / (vals[0] + vals[1]))
         out["direction_deg"] = float(np.degrees(np.arctan2(vecs[1, 0], vecs[0, 0])) % 180.0)
     else:
-        out["anisotropy"] = float("nan")  # 3D: see the eigenvalues
-        out["direction_deg"] = float("nan")
+        # (5/2)(F1 - F3): the amplitude a of P(n) = (1 + a (3 (n.e)^2 - 1)) / (4 pi) (module docstring)
+        tr = float(np.trace(F))
+        out["anisotropy"] = float(2.5 * (vals[0] - vals[-1]) / tr)
+        out["deviator"] = (7.5 * (F / tr - np.eye(d) / d)).tolist()
+        v = vecs[:, 0]
+        v = v if v[np.argmax(np.abs(v))] > 0 else -v      # a direction, not an orientation: fix the sign
+        out["direction"] = v.tolist()
+        out["direction_deg"] = float("nan")                # 2D only (an angle in the plane)
+        out["definition"] = FABRIC_ANISOTROPY_DEFINITION[3]
     return out
 
 
@@ -215,6 +262,34 @@ def orientation_histogram(normals: np.ndarray, fn: np.ndarray | None = None, nbi
             "mean_force_ratio": mean_f}
 
 
+def orientation_histogram_3d(normals: np.ndarray, fn: np.ndarray | None = None, nbins: int = 20,
+                             fabric: dict | None = None) -> dict:
+    """3D contact directions: for each axis e among x, y, z and the principal fabric direction, the
+    density of u = |n . e| on [0, 1] (integrates to 1; flat = 1 when isotropic), the second-order fabric
+    model ``1 + a_ee (3 u^2 - 1) / 2`` (a_ee = (15/2)(e.F.e - 1/3)) and the mean normal force per bin over
+    <f_n>. Returns ``edges``, ``center`` and per axis name ``{"axis", "count", "density", "model",
+    "mean_force_ratio"}`` under ``axes``."""
+    n = np.asarray(normals, dtype=float).reshape(-1, 3)
+    fab = fabric if fabric is not None else fabric_tensor(n)
+    F = np.asarray(fab["tensor"], dtype=float)
+    principal = np.asarray(fab.get("direction", [np.nan] * 3), dtype=float)
+    edges = np.linspace(0.0, 1.0, nbins + 1)
+    center = 0.5 * (edges[1:] + edges[:-1])
+    axes = {}
+    for name, e in (("x", np.eye(3)[0]), ("y", np.eye(3)[1]), ("z", np.eye(3)[2]), ("principal", principal)):
+        u = np.abs(n @ e) if len(n) and np.all(np.isfinite(e)) else np.zeros(0)
+        cnt, _ = np.histogram(np.minimum(u, 1.0), edges)
+        dens = cnt / max(len(u), 1) / np.diff(edges)
+        a_ee = 7.5 * (float(e @ F @ e) - 1.0 / 3.0) if np.all(np.isfinite(e)) and np.all(np.isfinite(F)) else np.nan
+        mean_f = np.full(nbins, np.nan)
+        if fn is not None and len(u):
+            s, _ = np.histogram(np.minimum(u, 1.0), edges, weights=np.asarray(fn, float) / np.mean(fn))
+            mean_f = np.where(cnt > 0, s / np.maximum(cnt, 1), np.nan)
+        axes[name] = {"axis": e.tolist(), "count": cnt, "density": dens,
+                      "model": 1.0 + a_ee * (3.0 * center**2 - 1.0) / 2.0, "a_ee": a_ee, "mean_force_ratio": mean_f}
+    return {"edges": edges, "center": center, "axes": axes}
+
+
 # ----------------------------------------------------------------------------- velocity map
 def wrap_positions(positions: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Centres mapped into the cell: r = h s with s in [0, 1)^d."""
@@ -224,10 +299,14 @@ def wrap_positions(positions: np.ndarray, h: np.ndarray) -> np.ndarray:
 
 
 def velocity_map(frame: dict) -> dict:
-    """Centres and fluctuating velocities in the cell and its 8 neighbouring images (2D)."""
+    """Centres and fluctuating velocities in the cell and its 8 neighbouring images (2D); in 3D those of
+    the grains cut by the mid-plane z = h_zz / 2, in its section of the cell and 8 in-plane images
+    (:func:`velocity_slice_3d`)."""
     h = np.asarray(frame["h"], dtype=float)
+    if h.shape == (3, 3):
+        return velocity_slice_3d(frame)
     if h.shape != (2, 2):
-        raise ValueError("the velocity map is 2D only")
+        raise ValueError("the velocity map needs a 2D or 3D cell")
     r0 = wrap_positions(frame["positions"], h)
     v = np.asarray(frame["velocity"], dtype=float)
     n = len(r0)
@@ -247,9 +326,50 @@ def velocity_map(frame: dict) -> dict:
     return {key: np.concatenate(val) for key, val in rows.items()}
 
 
+def velocity_slice_3d(frame: dict) -> dict:
+    """3D: the grains cut by the cell's mid-plane z = z0 = h_zz / 2 (a slice parallel to xy), wrapped
+    into the cell and repeated over the 8 in-plane images ``r + m a_1 + n a_2``. Columns: image_1,
+    image_2, id, x, y, z, vx, vy, vz, speed (|v|, 3 components), radius, section_radius
+    (sqrt(r^2 - (z - z0)^2), the circle the plane cuts). Needs the upper-triangular h of cdsim (a_1, a_2
+    in the xy plane)."""
+    h = np.asarray(frame["h"], dtype=float)
+    if h.shape != (3, 3) or h[2, 0] != 0.0 or h[2, 1] != 0.0 or h[1, 0] != 0.0:
+        raise ValueError("the 3D velocity slice needs an upper-triangular 3x3 cell matrix")
+    z0 = 0.5 * h[2, 2]
+    r0 = wrap_positions(frame["positions"], h)
+    rad = np.asarray(frame["radius"], dtype=float)
+    dz = r0[:, 2] - z0
+    cut = np.abs(dz) < rad
+    r0, rad, dz = r0[cut], rad[cut], dz[cut]
+    v = np.asarray(frame["velocity"], dtype=float)[cut]
+    ids = np.asarray(frame["ids"])[cut]
+    n = len(r0)
+    keys = ("image_1", "image_2", "id", "x", "y", "z", "vx", "vy", "vz", "speed", "radius", "section_radius")
+    rows = {k: [] for k in keys}
+    for m in (-1, 0, 1):
+        for k in (-1, 0, 1):
+            r = r0 + m * h[:, 0] + k * h[:, 1]
+            rows["image_1"].append(np.full(n, m))
+            rows["image_2"].append(np.full(n, k))
+            rows["id"].append(ids)
+            for c, name in enumerate("xyz"):
+                rows[name].append(r[:, c])
+                rows["v" + name].append(v[:, c])
+            rows["speed"].append(np.linalg.norm(v, axis=1))
+            rows["radius"].append(rad)
+            rows["section_radius"].append(np.sqrt(np.maximum(rad**2 - dz**2, 0.0)))
+    out = {key: np.concatenate(val) if n else np.zeros(0) for key, val in rows.items()}
+    for key in ("image_1", "image_2", "id"):
+        out[key] = out[key].astype(np.int64)
+    return out
+
+
 # ----------------------------------------------------------------------------- stress
 def contact_stress(frame: dict, contacts: dict, density: float | None = None) -> dict:
-    """Contact (and kinetic, when ``density`` is given) stress of the snapshot, compression positive."""
+    """Contact (and kinetic, when ``density`` is given) stress of the snapshot, compression positive:
+    ``contact``, ``kinetic``, ``total`` (symmetrised) tensors, its ``principal`` values (descending),
+    ``p = tr / d`` and ``q`` (2D (s1 - s2)/2, 3D sqrt(3 J2); ``q_definition``), ``packing_fraction``
+    (with ``density``) and ``asymmetry`` max |sigma_ij - sigma_ji| / p."""
     h = np.asarray(frame["h"], dtype=float)
     d = h.shape[0]
     V = abs(float(np.linalg.det(h)))
@@ -274,22 +394,40 @@ def contact_stress(frame: dict, contacts: dict, density: float | None = None) ->
     sym = 0.5 * (sig + sig.T)
     ev = np.linalg.eigvalsh(sym)[::-1]
     p = float(np.trace(sym) / d)
-    q = float((ev[0] - ev[-1]) / 2.0) if d == 2 else float(ev[0] - ev[-1])
-    out.update(total=sym.tolist(), p=p, q=q, q_over_p=q / p if p else math.nan,
-               asymmetry=float(abs(sig[0, 1] - sig[1, 0]) / max(abs(p), 1e-300)))
+    if d == 2:
+        q = float((ev[0] - ev[-1]) / 2.0)
+    else:
+        dev = sym - p * np.eye(d)
+        q = float(math.sqrt(1.5 * float(np.sum(dev * dev))))   # sqrt(3 J2)
+    out.update(total=sym.tolist(), principal=ev.tolist(), p=p, q=q, q_over_p=q / p if p else math.nan,
+               q_definition=Q_DEFINITION[d],
+               asymmetry=float(np.max(np.abs(sig - sig.T)) / max(abs(p), 1e-300)))
     return out
 
 
 # ----------------------------------------------------------------------------- one frame, one run
-def analyze_frame(frame: dict, density: float | None = None, min_contacts: int = 2) -> dict:
-    """Every scalar result for one snapshot (JSON-ready) plus the arrays behind the tables ("_arrays")."""
+def default_min_contacts(dim: int, friction: float | None = None) -> int:
+    """The rattler threshold of the module docstring: d + 1 for a frictionless case (``friction`` == 0),
+    else 2 (also when ``friction`` is None, unknown)."""
+    if friction is not None and float(friction) == 0.0:
+        return RATTLER_MIN_CONTACTS["frictionless"][int(dim)]
+    return RATTLER_MIN_CONTACTS["frictional"]
+
+
+def analyze_frame(frame: dict, density: float | None = None, min_contacts: int | None = None,
+                  friction: float | None = None) -> dict:
+    """Every scalar result for one snapshot (JSON-ready) plus the arrays behind the tables ("_arrays").
+    ``min_contacts`` None: :func:`default_min_contacts` of the frame's dimension and ``friction``."""
     c = frame_contacts(frame)
     N = len(frame["radius"])
+    d = np.asarray(frame["h"]).shape[0]
+    if min_contacts is None:
+        min_contacts = default_min_contacts(d, friction)
     coord = coordination(N, c["i"], c["j"], min_contacts)
     nr_mask = ~coord["rattler_mask"][c["i"]] & ~coord["rattler_mask"][c["j"]]
     res = {
         "snapshot": frame.get("index"), "step": frame["step"], "time": frame["time"], "stage_index": frame["stage"],
-        "n_particles": N, "n_contacts": int(len(c["fn"])),
+        "dimension": int(d), "n_particles": N, "n_contacts": int(len(c["fn"])),
         "fabric": fabric_tensor(c["normal"]),
         "fabric_no_rattlers": fabric_tensor(c["normal"][nr_mask]),
         "force_weighted_fabric": fabric_tensor(c["normal"], c["fn"]) if len(c["fn"]) else fabric_tensor(c["normal"]),
@@ -298,8 +436,8 @@ def analyze_frame(frame: dict, density: float | None = None, min_contacts: int =
         "stress": contact_stress(frame, c, density),
         "h": np.asarray(frame["h"]).tolist(),
     }
-    res["forces"]["tangential_over_normal_max"] = (float(np.max(np.abs(c["ft"]) / c["fn"]))
-                                                   if len(c["fn"]) else math.nan)
+    ft = np.abs(c["ft"]) if c["ft"].ndim == 1 else np.linalg.norm(c["ft"], axis=1)   # 3D: |f_t| of the vector
+    res["forces"]["tangential_over_normal_max"] = float(np.max(ft / c["fn"])) if len(c["fn"]) else math.nan
     res["_arrays"] = {"contacts": c, "coord": coord}
     return res
 
@@ -326,10 +464,10 @@ def _fmt(v) -> str:
 
 
 def analyze_run(run: str | Path | RunFolder, snapshot: int = -1, out_dir: str | Path | None = None,
-                min_contacts: int = 2, figures: bool = True) -> dict:
+                min_contacts: int | None = None, figures: bool = True) -> dict:
     """Analyse snapshot ``snapshot`` of a run folder; write CSV, JSON and (``figures``) PNG files into
     ``out_dir`` (default RUN/analysis) named ``snapshot_<k:06d>_<what>``. Returns the results with a
-    ``files`` list."""
+    ``files`` list. ``min_contacts`` (rattler rule) None: d + 1 when the case is frictionless, else 2."""
     rf = run if isinstance(run, RunFolder) else RunFolder(run)
     frame = rf.frame(snapshot)
     k = frame["index"]
@@ -337,7 +475,9 @@ def analyze_run(run: str | Path | RunFolder, snapshot: int = -1, out_dir: str | 
     out.mkdir(parents=True, exist_ok=True)
     case = rf.case
     density = case.get("particles", {}).get("density")
-    res = analyze_frame(frame, density=float(density) if density else None, min_contacts=min_contacts)
+    friction = case.get("contact", {}).get("friction")
+    res = analyze_frame(frame, density=float(density) if density else None, min_contacts=min_contacts,
+                        friction=friction)
     arr = res.pop("_arrays")
     c, coord = arr["contacts"], arr["coord"]
     names = rf.stage_names()
@@ -369,31 +509,53 @@ def analyze_run(run: str | Path | RunFolder, snapshot: int = -1, out_dir: str | 
                f"P(f/<f>) of the force-bearing contacts, <f> = {fit['mean_force']!r}; fit = A exp(beta (1 - x)) "
                f"for x > 1, beta = {fit['beta']!r} +- {fit['beta_err']!r} (MLE), A = {fit['amplitude']!r}")
     files.append(p)
-    oh = orientation_histogram(c["normal"], c["fn"])
     fab = res["fabric"]
-    a, th_a = fab["anisotropy"], math.radians(fab["direction_deg"]) if math.isfinite(fab["direction_deg"]) else 0.0
-    model = (1.0 + a * np.cos(2.0 * (oh["center"] - th_a))) / (2 * np.pi)
     p = Path(f"{prefix}_orientation.csv")
-    _write_csv(p, {"theta_low": oh["edges"][:-1], "theta_high": oh["edges"][1:], "theta": oh["center"],
-                   "count": oh["count"], "density": oh["density"], "fabric_model": model,
-                   "mean_force_ratio": oh["mean_force_ratio"]},
-               "contact directions (radians from x; each contact as n and -n); density integrates to 1; "
-               f"fabric_model = (1 + a cos 2(theta - theta_a)) / (2 pi), a = {a!r}, theta_a = {th_a!r}")
+    if frame["dim"] == 2:
+        oh = orientation_histogram(c["normal"], c["fn"])
+        a = fab["anisotropy"]
+        th_a = math.radians(fab["direction_deg"]) if math.isfinite(fab["direction_deg"]) else 0.0
+        model = (1.0 + a * np.cos(2.0 * (oh["center"] - th_a))) / (2 * np.pi)
+        _write_csv(p, {"theta_low": oh["edges"][:-1], "theta_high": oh["edges"][1:], "theta": oh["center"],
+                       "count": oh["count"], "density": oh["density"], "fabric_model": model,
+                       "mean_force_ratio": oh["mean_force_ratio"]},
+                   "contact directions (radians from x; each contact as n and -n); density integrates to 1; "
+                   f"fabric_model = (1 + a cos 2(theta - theta_a)) / (2 pi), a = {a!r}, theta_a = {th_a!r}")
+    else:
+        oh = orientation_histogram_3d(c["normal"], c["fn"], fabric=fab)
+        model = None
+        cols = {"u_low": oh["edges"][:-1], "u_high": oh["edges"][1:], "u": oh["center"]}
+        for name, ax in oh["axes"].items():
+            cols.update({f"count_{name}": ax["count"], f"density_{name}": ax["density"],
+                         f"fabric_model_{name}": ax["model"], f"mean_force_ratio_{name}": ax["mean_force_ratio"]})
+        _write_csv(p, cols, "3D contact directions: density of u = |n . e| on [0, 1] (integrates to 1; 1 = isotropic) "
+                            "for e = x, y, z and the principal fabric direction "
+                            f"{fab.get('direction')!r}; fabric_model = 1 + a_ee (3 u^2 - 1) / 2, "
+                            "a_ee = (15/2)(e.F.e - 1/3); "
+                            f"a = (5/2)(F1 - F3) = {fab['anisotropy']!r}")
     files.append(p)
     N = len(frame["radius"])
     wr = wrap_positions(frame["positions"], np.asarray(frame["h"]))
     p = Path(f"{prefix}_particles.csv")
-    _write_csv(p, {"id": frame["ids"], "x": wr[:, 0], "y": wr[:, 1], "radius": frame["radius"],
-                   "vx": frame["velocity"][:, 0], "vy": frame["velocity"][:, 1],
+    xyz = "xyz"[: frame["dim"]]
+    _write_csv(p, {"id": frame["ids"], **{a: wr[:, k] for k, a in enumerate(xyz)}, "radius": frame["radius"],
+                   **{f"v{a}": frame["velocity"][:, k] for k, a in enumerate(xyz)},
                    "contacts": coord["contacts_per_particle"], "rattler": coord["rattler_mask"]},
                f"centres wrapped into the cell; contacts = force-bearing contacts; {coord['rattler_rule']}")
     files.append(p)
+    vm = velocity_map(frame)
+    p = Path(f"{prefix}_velocity_map.csv")
     if frame["dim"] == 2:
-        vm = velocity_map(frame)
-        p = Path(f"{prefix}_velocity_map.csv")
         _write_csv(p, vm, "fluctuating velocity at the centres in the cell (image_1 = image_2 = 0) and its 8 "
                           "images: r + image_1 a_1 + image_2 a_2 (a_k = column k of h)")
-        files.append(p)
+    else:
+        h = np.asarray(frame["h"])
+        _write_csv(p, vm, f"3D slice: the grains cut by the mid-plane z = h_zz / 2 = {0.5 * h[2, 2]!r} (parallel "
+                          "to xy), at their centres wrapped into the cell (image_1 = image_2 = 0) and at the 8 "
+                          "in-plane images r + image_1 a_1 + image_2 a_2; section_radius = sqrt(r^2 - (z - z0)^2)")
+        res["velocity_slice"] = {"plane": "z = h_zz / 2 (parallel to xy)", "z0": float(0.5 * h[2, 2]),
+                                 "grains_cut": int(np.count_nonzero((vm["image_1"] == 0) & (vm["image_2"] == 0)))}
+    files.append(p)
     res["velocity"] = {"mean_speed": float(np.mean(np.linalg.norm(frame["velocity"], axis=1))) if N else math.nan,
                        "rms": float(np.sqrt(np.mean(np.sum(frame["velocity"] ** 2, axis=1)))) if N else math.nan}
     if figures:
@@ -412,17 +574,24 @@ def _num(v, fmt: str = ".4g") -> str:
 
 def format_analysis(res: dict) -> str:
     fab, co, fo, st = res["fabric"], res["coordination"], res["forces"], res["stress"]
+    if res.get("dimension", 2) == 3:
+        direction = ("(" + ", ".join(f"{v:.3f}" for v in fab["direction"]) + ")"
+                     if all(math.isfinite(v) for v in fab["direction"]) else "n/a")
+        fabric_line = (f", anisotropy a = (5/2)(F1 - F3) = {_num(fab['anisotropy'])}, principal direction "
+                       f"{direction}")
+    else:
+        fabric_line = f", anisotropy a = {_num(fab['anisotropy'])}, direction {_num(fab['direction_deg'], '.1f')} deg"
     lines = [
         f"snapshot {res['snapshot']}  step {res['step']}  t = {res['time']:.6g}  stage {res.get('stage', '')}",
         f"  grains {res['n_particles']}, force-bearing contacts {res['n_contacts']}",
         f"  coordination z = {co['z']:.4g}; without rattlers z = {_num(co['z_no_rattlers'])} "
         f"({co['n_rattlers']} rattlers, {100 * co['rattler_fraction']:.1f} %; {co['rattler_rule']})",
-        "  fabric F = [" + "; ".join(" ".join(f"{v:.4f}" for v in row) for row in fab["tensor"]) + "], "
-        f"anisotropy a = {_num(fab['anisotropy'])}, direction {_num(fab['direction_deg'], '.1f')} deg",
+        "  fabric F = [" + "; ".join(" ".join(f"{v:.4f}" for v in row) for row in fab["tensor"]) + "]" + fabric_line,
         f"  forces: <f_n> = {_num(fo['mean_force'])}, tail P ~ exp(beta (1 - f/<f>)): beta = "
         f"{_num(fo['beta'], '.3f')} +- {_num(fo['beta_err'], '.3f')} (MLE, {fo['n_tail']} contacts above the mean; "
         f"LSQ {_num(fo['beta_lsq'], '.3f')} +- {_num(fo['beta_lsq_err'], '.3f')})",
-        f"  contact stress: p = {st['p']:.5g}, q = {st['q']:.5g}, q/p = {st['q_over_p']:.4g}",
+        f"  contact stress: p = {st['p']:.5g}, q = {st['q']:.5g}, q/p = {st['q_over_p']:.4g}"
+        + (f"  ({st['q_definition']})" if res.get("dimension", 2) == 3 else ""),
     ]
     if "log_row" in res:
         lr = res["log_row"]

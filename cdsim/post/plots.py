@@ -10,6 +10,12 @@ axis is, by default, the accumulated strain ``sum over rows of sqrt(sum_kl (d st
 isotropic compression); ``strain="strain_xy"`` (any log column) plots against that column instead. Beside
 the PNGs: ``plot_data.csv`` (the x axes and every plotted column, one row per log row) and ``plots.json``
 (the files and, per figure and panel, the number of points of every line as drawn).
+
+3D runs get the same figures: the six stress components, and p and q with their 3D definitions in the
+titles (p = tr sigma / 3, q = sqrt(3 J2) = sqrt(3/2 s:s), as in log.csv). The grain pictures of ``cdsim
+analyze`` are 2D drawings; in 3D the velocity map is a SLICE, the mid-plane z = h_zz / 2 parallel to xy,
+with the cross-sections of the spheres it cuts (``velocity_map_figure``), and the contact orientations are
+densities of |n . e| for e = x, y, z and the principal fabric direction (``orientation_figure_3d``).
 """
 
 from __future__ import annotations
@@ -26,6 +32,12 @@ from cdsim.post.runfolder import RunFolder, RunLog
 __all__ = ["plot_run", "strain_axis", "QUANTITIES"]
 
 # name, title, y label, columns (a trailing * is a prefix), log-scale?
+# 3D titles where the definition differs from 2D (q = (s1 - s2) / 2 in 2D)
+TITLES_3D = {
+    "p_q": "Mean stress p = tr(sigma)/3 and deviator q = sqrt(3 J2) = sqrt(3/2 s:s)",
+    "q_over_p": "Stress ratio q/p, q = sqrt(3 J2)",
+}
+
 QUANTITIES = [
     ("stress", "Stress components (compression positive)", "stress", ["stress_*"]),
     ("p_q", "Mean stress p and deviator q", "stress", ["p", "q"]),
@@ -120,7 +132,10 @@ def plot_run(run: str | Path | RunFolder, out_dir: str | Path | None = None, str
     manifest = {"run": str(rf.path), "rows": len(log), "skipped_rows": log.skipped,
                 "strain_axis": strain_label, "stages": spans, "figures": {}, "files": []}
     plotted = {}
-    for name, title, ylabel, spec in QUANTITIES:
+    dim = rf.dim
+    manifest["dimension"] = dim
+    quantities = [(n, TITLES_3D.get(n, t) if dim == 3 else t, y, s) for n, t, y, s in QUANTITIES]
+    for name, title, ylabel, spec in quantities:
         cols = _columns(log, spec)
         if not cols:
             continue
@@ -132,12 +147,12 @@ def plot_run(run: str | Path | RunFolder, out_dir: str | Path | None = None, str
         fig.suptitle(f"{title}  ({rf.path.name})")
         path = out / f"{name}.png"
         fig.savefig(path)
-        manifest["figures"][name] = {"file": path.name, "panels": panels}
+        manifest["figures"][name] = {"file": path.name, "title": title, "panels": panels}
         manifest["files"].append(str(path))
         for c in cols:
             plotted[c] = log[c]
     # overview: all quantities against strain
-    present = [(n, t, y, _columns(log, s)) for n, t, y, s in QUANTITIES if _columns(log, s)]
+    present = [(n, t, y, _columns(log, s)) for n, t, y, s in quantities if _columns(log, s)]
     fig = _new_figure(12, 3.0 * math.ceil(len(present) / 2))
     axs = np.atleast_1d(fig.subplots(math.ceil(len(present) / 2), 2)).ravel()
     panels = []
@@ -186,12 +201,19 @@ def analysis_figures(frame, res, c, coord, pdf, fitline, oh, model, prefix) -> l
         ax.set_xlabel("f_n / <f_n>")
         ax.set_ylabel("probability density")
         ax.grid(alpha=0.3)
-    a2.set_yscale("log")
+    if np.any(pdf["density"] > 0):   # (a frame without contacts has an empty histogram)
+        a2.set_yscale("log")
     a1.legend(fontsize=8)
     fig.suptitle(f"Normal-force distribution, {res['n_contacts']} contacts; {tag}", fontsize=10)
     p = Path(f"{prefix}_forces.png")
     fig.savefig(p)
     files.append(p)
+    if frame["dim"] == 3:
+        p = Path(f"{prefix}_orientation.png")
+        orientation_figure_3d(res, oh, p, tag)
+        files.append(p)
+        files.append(velocity_map_figure(frame, res, coord, Path(f"{prefix}_velocity_map.png"), tag))
+        return files
     # orientations (polar)
     fig = _new_figure(10, 4.6)
     ax1 = fig.add_subplot(1, 2, 1, projection="polar")
@@ -217,25 +239,68 @@ def analysis_figures(frame, res, c, coord, pdf, fitline, oh, model, prefix) -> l
     return files
 
 
+def orientation_figure_3d(res, oh, path: Path, tag: str = "") -> Path:
+    """3D contact orientations: density of |n . e| for e = x, y, z and the principal fabric direction, with the
+    second-order fabric model, and the mean normal force by |n . e|."""
+    fab = res["fabric"]
+    fig = _new_figure(10, 4.2)
+    a1, a2 = fig.subplots(1, 2)
+    c = oh["center"]
+    for k, (name, ax) in enumerate(oh["axes"].items()):
+        col = f"C{k}"
+        label = name if name != "principal" else "principal direction of F"
+        a1.step(oh["edges"], np.append(ax["density"], ax["density"][-1]), where="post", color=col, lw=1.3,
+                label=f"{label} (a_ee = {ax['a_ee']:.3f})")
+        a1.plot(c, ax["model"], color=col, ls="--", lw=1.0)
+        a2.plot(c, ax["mean_force_ratio"], "o-", color=col, ms=3, lw=1.0, label=label)
+    a1.axhline(1.0, color="0.5", lw=0.8, ls=":")
+    a1.set_xlabel("u = |n . e|  (cos of the angle to the axis e)")
+    a1.set_ylabel("density of u (1 = isotropic)")
+    a1.set_title(f"contact directions; dashed: 1 + a_ee (3u^2 - 1)/2; a = (5/2)(F1 - F3) = {fab['anisotropy']:.3f}",
+                 fontsize=8)
+    a1.legend(fontsize=7)
+    a1.grid(alpha=0.3)
+    a1.set_xlim(0, 1)
+    a2.axhline(1.0, color="0.5", lw=0.8, ls=":")
+    a2.set_xlabel("u = |n . e|")
+    a2.set_ylabel("mean f_n / <f_n>")
+    fw = res["force_weighted_fabric"]
+    a2.set_title(f"mean normal force by direction (a_cn = {fw['anisotropy']:.3f})", fontsize=9)
+    a2.grid(alpha=0.3)
+    a2.set_xlim(0, 1)
+    fig.suptitle(tag, fontsize=10)
+    fig.savefig(path)
+    return path
+
+
 def velocity_map_figure(frame, res, coord, path: Path, tag: str = "") -> Path:
-    """Fluctuating velocities as arrows in the cell and its 8 periodic images (seed Fig. 6)."""
+    """Fluctuating velocities as arrows in the cell and its 8 periodic images (seed Fig. 6). 3D: in the slice
+    z = h_zz / 2 (parallel to xy): the spheres it cuts drawn at their cross-sections, the in-plane velocity
+    (v_x, v_y), the cell's section (the parallelogram a_1, a_2 through a_3 / 2) and its 8 in-plane images."""
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle, Polygon
 
-    from cdsim.post.analyze import velocity_map
+    from cdsim.post.analyze import ids_to_index, velocity_map
 
     vm = velocity_map(frame)
     h = np.asarray(frame["h"], dtype=float)
-    a1, a2 = h[:, 0], h[:, 1]
+    d = h.shape[0]
+    a1, a2 = h[:2, 0], h[:2, 1]
+    origin = 0.5 * h[:2, 2] if d == 3 else np.zeros(2)   # the slice cuts the cell through a_3 / 2
     fig = _new_figure(9, 9)
     ax = fig.subplots()
-    rat = np.tile(coord["rattler_mask"], 9)
-    circles = [Circle((x, y), r) for x, y, r in zip(vm["x"], vm["y"], vm["radius"], strict=True)]
+    if d == 2:
+        rat = np.tile(coord["rattler_mask"], 9)
+        drawn_radius = vm["radius"]
+    else:
+        rat = coord["rattler_mask"][ids_to_index(frame["ids"], vm["id"])] if len(vm["id"]) else np.zeros(0, bool)
+        drawn_radius = vm["section_radius"]
+    circles = [Circle((x, y), r) for x, y, r in zip(vm["x"], vm["y"], drawn_radius, strict=True)]
     ax.add_collection(PatchCollection(circles, facecolor=np.where(rat, "#f7ebe3", "#e6e6e6"),
                                       edgecolor="none", zorder=1))
     for m in (-1, 0, 1):
         for k in (-1, 0, 1):
-            o = m * a1 + k * a2
+            o = origin + m * a1 + k * a2
             quad = np.array([o, o + a1, o + a1 + a2, o + a2])
             central = m == 0 and k == 0
             ax.add_patch(Polygon(quad, closed=True, fill=False, edgecolor="k" if central else "0.45",
@@ -244,20 +309,26 @@ def velocity_map_figure(frame, res, coord, path: Path, tag: str = "") -> Path:
     dmean = 2.0 * float(np.mean(frame["radius"]))
     vref = float(np.percentile(speed, 95)) if len(speed) and np.percentile(speed, 95) > 0 else 1.0
     # arrow of the 95th-percentile speed = 1.5 mean diameters long
-    q = ax.quiver(vm["x"], vm["y"], vm["vx"], vm["vy"], speed, cmap="viridis", angles="xy", scale_units="xy",
-                  scale=vref / (1.5 * dmean), width=0.0022, zorder=4)
-    ax.quiverkey(q, 0.70, -0.075, vref, f"{vref:.3g} (95th percentile speed)", labelpos="E", coordinates="axes",
-                 fontproperties={"size": 8})
-    cb = fig.colorbar(q, ax=ax, shrink=0.7, pad=0.01)
-    cb.set_label("|v| (fluctuating)")
-    corners = np.array([m * a1 + k * a2 for m in (-1, 2) for k in (-1, 2)])
+    if len(speed):   # (a 3D slice may cut no grain)
+        q = ax.quiver(vm["x"], vm["y"], vm["vx"], vm["vy"], speed, cmap="viridis", angles="xy", scale_units="xy",
+                      scale=vref / (1.5 * dmean), width=0.0022, zorder=4)
+        ax.quiverkey(q, 0.70, -0.075, vref, f"{vref:.3g} (95th percentile speed)", labelpos="E",
+                     coordinates="axes", fontproperties={"size": 8})
+        cb = fig.colorbar(q, ax=ax, shrink=0.7, pad=0.01)
+        cb.set_label("|v| (fluctuating)" if d == 2 else "|v| (fluctuating, all 3 components)")
+    corners = np.array([origin + m * a1 + k * a2 for m in (-1, 2) for k in (-1, 2)])
     pad = dmean
     ax.set_xlim(corners[:, 0].min() - pad, corners[:, 0].max() + pad)
     ax.set_ylim(corners[:, 1].min() - pad, corners[:, 1].max() + pad)
     ax.set_aspect("equal")
     ax.set_xlabel("x")
     ax.set_ylabel("y")
-    ax.set_title(f"Fluctuating velocity in the cell (solid) and its 8 periodic images\n{tag}; "
-                 "rattlers shaded", fontsize=9)
+    if d == 2:
+        ax.set_title(f"Fluctuating velocity in the cell (solid) and its 8 periodic images\n{tag}; "
+                     "rattlers shaded", fontsize=9)
+    else:
+        ax.set_title(f"3D slice z = h_zz/2 = {0.5 * h[2, 2]:.4g} (parallel to xy): spheres cut by it at their "
+                     f"cross-sections, in-plane velocity (v_x, v_y),\ncell section (solid) and 8 in-plane images; "
+                     f"{tag}; rattlers shaded", fontsize=9)
     fig.savefig(path, dpi=90)
     return path

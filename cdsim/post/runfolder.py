@@ -249,7 +249,10 @@ class RunFolder:
                     raw = f["case_toml"][()]
                     out["case_toml"] = raw.decode() if isinstance(raw, bytes) else str(raw)
                 if "pairs" in f:
-                    pn = f["pairs/Pn"][()] if "pairs/Pn" in f else np.zeros(0)
+                    try:
+                        pn = _pair_impulses(f)[0]
+                    except KeyError:
+                        pn = np.zeros(0)
                     out["n_pairs"] = int(f["pairs"].attrs.get("n", pn.shape[0]))
                     out["n_force_bearing"] = int(np.count_nonzero(pn > 0))
                 try:
@@ -336,10 +339,28 @@ class RunFolder:
         return {"index": row["index"], "dim": d, **read_frame(row["path"], d)}
 
 
-def _checkpoint_observables(f: h5py.File, attrs: dict) -> dict:
-    """Packing fraction, coordination and the contact stress (2D) of a checkpoint's state.
+def _pair_impulses(f: h5py.File) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The pairs' impulses of a checkpoint in the contact frame: P_n (n,), the tangential part (n, d - 1)
+    and the 3D tangent t1 (n, 3) (None in 2D / when absent). Checkpoint format 2 stores ``P`` (n, d) =
+    [P_n, P_t] (2D, along t = z x n) or [P_n, P_t1, P_t2] (3D, t2 = n x t1) and ``tangent``; format 1
+    (2D) stored ``Pn`` and ``Pt``."""
+    g = f["pairs"]
+    if "P" in g:
+        P = g["P"][()]
+        P = P.reshape(len(P), -1)
+        tangent = g["tangent"][()] if "tangent" in g else None
+        return P[:, 0], P[:, 1:], tangent
+    return g["Pn"][()], g["Pt"][()].reshape(-1, 1), None
 
-    Forces are the stored impulses over ``dt_prev``; the kinetic part of the stress is left out.
+
+def _checkpoint_observables(f: h5py.File, attrs: dict) -> dict:
+    """Packing fraction (2D: pi r^2, 3D: 4/3 pi r^3 over det h), coordination and the contact stress of a
+    checkpoint's state (tensor, p, q; 3D: q = sqrt(3 J2)).
+
+    Forces are the stored impulses over ``dt_prev``; the kinetic part of the stress is left out. The contact
+    frame is rebuilt from the current branch vectors: n = l / |l|, 2D t = (-n_y, n_x); 3D t1 = the stored
+    tangent projected on the plane normal to n, t2 = n x t1 (cdsim/core/contact.py). Without a stored 3D
+    tangent only p is given (the trace needs the normal impulses only: tr(f (x) l) = f_n |l|).
     """
     h = f["cell/h"][()]
     d = h.shape[0]
@@ -348,27 +369,43 @@ def _checkpoint_observables(f: h5py.File, attrs: dict) -> dict:
     n = len(r)
     vol = np.pi * r**2 if d == 2 else 4.0 / 3.0 * np.pi * r**3
     out = {"packing_fraction": float(vol.sum() / V)}
-    pn = f["pairs/Pn"][()]
+    pn, pt, tangent = _pair_impulses(f)
     pos = pn > 0
     out["n_contacts"] = int(pos.sum())
     out["coordination"] = 2.0 * out["n_contacts"] / n if n else float("nan")
     dt = float(attrs.get("dt_prev") or 0.0)
-    if d == 2 and dt > 0 and pos.any():
+    if dt > 0 and pos.any():
         s = f["particles/s"][()]
         pi, pj = f["pairs/pi"][()][pos].astype(int), f["pairs/pj"][()][pos].astype(int)
         shift = f["pairs/shift"][()][pos]
         l = (s[pj] + shift - s[pi]) @ h.T
         nn = l / np.linalg.norm(l, axis=1)[:, None]
-        t = np.stack([-nn[:, 1], nn[:, 0]], axis=1)
-        fv = (pn[pos][:, None] * nn + f["pairs/Pt"][()][pos][:, None] * t) / dt
+        if d == 2:
+            t = np.stack([-nn[:, 1], nn[:, 0]], axis=1)
+            fv = (pn[pos][:, None] * nn + pt[pos][:, :1] * t) / dt
+        elif tangent is not None:
+            t1 = tangent[pos] - np.sum(tangent[pos] * nn, axis=1)[:, None] * nn
+            t1 /= np.maximum(np.linalg.norm(t1, axis=1), 1e-300)[:, None]
+            t2 = np.cross(nn, t1)
+            fv = (pn[pos][:, None] * nn + pt[pos][:, :1] * t1 + pt[pos][:, 1:2] * t2) / dt
+        else:
+            p = float(np.sum(pn[pos] / dt * np.linalg.norm(l, axis=1)) / (3.0 * V))
+            out.update(p=p, stress_note="3D: p only (no tangent frame stored), contact part, no kinetic part")
+            return out
         sig = np.einsum("ci,cj->ij", fv, l) / V
         sym = 0.5 * (sig + sig.T)
         ev = np.linalg.eigvalsh(sym)
-        p = float(np.trace(sym) / 2)
-        q = float((ev[-1] - ev[0]) / 2)
-        out.update(p=p, q=q, q_over_p=q / p if p else float("nan"),
-                   stress={"xx": float(sym[0, 0]), "yy": float(sym[1, 1]), "xy": float(sym[0, 1])},
-                   stress_note="contact part only (impulses / dt_prev), no kinetic part")
+        p = float(np.trace(sym) / d)
+        if d == 2:
+            q = float((ev[-1] - ev[0]) / 2)
+            stress = {"xx": float(sym[0, 0]), "yy": float(sym[1, 1]), "xy": float(sym[0, 1])}
+        else:
+            dev = sym - p * np.eye(3)
+            q = float(np.sqrt(1.5 * np.sum(dev * dev)))      # sqrt(3 J2)
+            stress = {k: float(sym["xyz".index(k[0]), "xyz".index(k[1])]) for k in ("xx", "yy", "zz", "xy", "xz", "yz")}
+        out.update(p=p, q=q, q_over_p=q / p if p else float("nan"), stress=stress,
+                   stress_note="contact part only (impulses / dt_prev), no kinetic part"
+                   + ("; q = sqrt(3 J2)" if d == 3 else ""))
     return out
 
 

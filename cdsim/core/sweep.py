@@ -1,0 +1,277 @@
+"""The nonlinear Gauss-Seidel solve (seed §2.4, §4): one outer loop with one stopping rule, over the
+d-specialised sweeps.
+
+Why specialised sweeps: the sweep is the hot loop (25-35 ns per contact update in 2D). The generic reference
+sweep (contact.sweep_reference: the helpers of contact.py, small loops over d unrolled through the dimension
+tag, (d,) work arrays) ran 1.2x slower than these on captured 2D and 3D shear problems (N ~ 2000 contacts,
+400 sweeps, alternating runs in one process; 8-16x slower before the loops had a compile-time length); the
+sweeps here hold the frame, the relative velocity and the impulse change in scalars. They call the same local solution
+(contact.local_solve / normal_update) and the same cell-body update (cellbody.absorb) as the reference sweep
+contact.sweep_reference, and tests/test_core_reference.py asserts that they agree with it.
+
+Sweep contract (sweep_2d, sweep_3d, contact.sweep_reference): one Gauss-Seidel pass over the contacts
+perm[q] (or q when perm is empty) for q in range(q0, q1, dq); each contact gets the exact local solution with
+the current velocities, applied at once to the grains and, when the cell has stress-controlled components,
+to the cell (one more body of the sweep). tangential = False (mu = 0 scenes) skips u_t, W_tt and rotations.
+Mutates C.P, v, w, cell.hdot, cell.hdot_raw. Returns (sum of squared impulse changes, largest squared change,
+sum of P_n, number of contacts with P_n > 0). The projections are branch-free min/max: measured 2x faster
+than if/else where half the contacts open (unpredictable branches).
+"""
+
+import math
+
+import numba
+import numpy as np
+
+from cdsim.core import cellbody, jit, pjit
+from cdsim.core.contact import local_solve, normal_update, sweep_reference
+
+
+@jit
+def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+    """Disks: see the module docstring."""
+    dsq = 0.0
+    dmax = 0.0
+    sum_pn = 0.0
+    n_pos = 0
+    cell_on = cell.comps.shape[0] > 0
+    use_perm = perm.shape[0] > 0
+    hd = cell.hdot
+    F = C.frame
+    ds = C.ds
+    P = C.P
+    tg = C.target
+    for q in range(q0, q1, dq):
+        k = perm[q] if use_perm else q
+        i = C.i[k]
+        j = C.j[k]
+        nx = F[k, 0, 0]
+        ny = F[k, 0, 1]
+        # t = z x n, as the narrow phase set it (contact.fresh_tangent): recomputed, not loaded
+        tx = -ny
+        ty = nx
+        ddx = ds[k, 0]
+        ddy = ds[k, 1]
+        dvx = v[j, 0] - v[i, 0] + hd[0, 0] * ddx + hd[0, 1] * ddy
+        dvy = v[j, 1] - v[i, 1] + hd[1, 1] * ddy
+        un = dvx * nx + dvy * ny
+        pn0 = P[k, 0]
+        if tangential:
+            ut = dvx * tx + dvy * ty - (C.ri[k] * w[i, 2] + C.rj[k] * w[j, 2])
+            pt0 = P[k, 1]
+            pn, pt, _ = local_solve(pn0, pt0, 0.0, un, ut, 0.0, tg[k, 0], tg[k, 1], 0.0, C.wn[k], C.wt[k], mu,
+                                    relax)
+            P[k, 1] = pt
+            dpt = pt - pt0
+        else:
+            pn = normal_update(pn0, un, tg[k, 0], C.wn[k], relax)
+            dpt = 0.0
+        P[k, 0] = pn
+        sum_pn += pn
+        n_pos += pn > 0.0
+        dpn = pn - pn0
+        ch = dpn * dpn + dpt * dpt
+        dsq += ch
+        dmax = max(dmax, ch)
+        px = dpn * nx + dpt * tx
+        py = dpn * ny + dpt * ty
+        imj = inv_m[j]
+        imi = inv_m[i]
+        v[j, 0] += px * imj
+        v[j, 1] += py * imj
+        v[i, 0] -= px * imi
+        v[i, 1] -= py * imi
+        if tangential:
+            w[j, 2] -= C.rj[k] * dpt * inv_I[j]
+            w[i, 2] -= C.ri[k] * dpt * inv_I[i]
+        if cell_on:
+            cellbody.absorb(cell, C.J, k, px, py, 0.0)
+    return dsq, dmax, sum_pn, n_pos
+
+
+@jit
+def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+    """Spheres: see the module docstring (frame rows n, t1, t2 = n x t1; contact.py for the kinematics)."""
+    dsq = 0.0
+    dmax = 0.0
+    sum_pn = 0.0
+    n_pos = 0
+    cell_on = cell.comps.shape[0] > 0
+    use_perm = perm.shape[0] > 0
+    hd = cell.hdot
+    F = C.frame
+    ds = C.ds
+    P = C.P
+    tg = C.target
+    for q in range(q0, q1, dq):
+        k = perm[q] if use_perm else q
+        i = C.i[k]
+        j = C.j[k]
+        nx = F[k, 0, 0]
+        ny = F[k, 0, 1]
+        nz = F[k, 0, 2]
+        d0 = ds[k, 0]
+        d1 = ds[k, 1]
+        d2 = ds[k, 2]
+        dvx = v[j, 0] - v[i, 0] + hd[0, 0] * d0 + hd[0, 1] * d1 + hd[0, 2] * d2
+        dvy = v[j, 1] - v[i, 1] + hd[1, 1] * d1 + hd[1, 2] * d2
+        dvz = v[j, 2] - v[i, 2] + hd[2, 2] * d2
+        un = dvx * nx + dvy * ny + dvz * nz
+        pn0 = P[k, 0]
+        if tangential:
+            ax = F[k, 1, 0]
+            ay = F[k, 1, 1]
+            az = F[k, 1, 2]
+            bx = F[k, 2, 0]
+            by = F[k, 2, 1]
+            bz = F[k, 2, 2]
+            ri = C.ri[k]
+            rj = C.rj[k]
+            ox = ri * w[i, 0] + rj * w[j, 0]
+            oy = ri * w[i, 1] + rj * w[j, 1]
+            oz = ri * w[i, 2] + rj * w[j, 2]
+            ut1 = dvx * ax + dvy * ay + dvz * az - (ox * bx + oy * by + oz * bz)
+            ut2 = dvx * bx + dvy * by + dvz * bz + (ox * ax + oy * ay + oz * az)
+            p10 = P[k, 1]
+            p20 = P[k, 2]
+            pn, p1, p2 = local_solve(pn0, p10, p20, un, ut1, ut2, tg[k, 0], tg[k, 1], tg[k, 2], C.wn[k],
+                                     C.wt[k], mu, relax)
+            P[k, 1] = p1
+            P[k, 2] = p2
+            dp1 = p1 - p10
+            dp2 = p2 - p20
+        else:
+            pn = normal_update(pn0, un, tg[k, 0], C.wn[k], relax)
+            ax = ay = az = bx = by = bz = 0.0
+            ri = rj = 0.0
+            dp1 = 0.0
+            dp2 = 0.0
+        P[k, 0] = pn
+        sum_pn += pn
+        n_pos += pn > 0.0
+        dpn = pn - pn0
+        ch = dpn * dpn + dp1 * dp1 + dp2 * dp2
+        dsq += ch
+        dmax = max(dmax, ch)
+        px = dpn * nx + dp1 * ax + dp2 * bx
+        py = dpn * ny + dp1 * ay + dp2 * by
+        pz = dpn * nz + dp1 * az + dp2 * bz
+        imj = inv_m[j]
+        imi = inv_m[i]
+        v[j, 0] += px * imj
+        v[j, 1] += py * imj
+        v[j, 2] += pz * imj
+        v[i, 0] -= px * imi
+        v[i, 1] -= py * imi
+        v[i, 2] -= pz * imi
+        if tangential:
+            # n x dP = dp1 t2 - dp2 t1
+            cx = dp1 * bx - dp2 * ax
+            cy = dp1 * by - dp2 * ay
+            cz = dp1 * bz - dp2 * az
+            fj = rj * inv_I[j]
+            fi = ri * inv_I[i]
+            w[j, 0] -= fj * cx
+            w[j, 1] -= fj * cy
+            w[j, 2] -= fj * cz
+            w[i, 0] -= fi * cx
+            w[i, 1] -= fi * cy
+            w[i, 2] -= fi * cz
+        if cell_on:
+            cellbody.absorb(cell, C.J, k, px, py, pz)
+    return dsq, dmax, sum_pn, n_pos
+
+
+@jit
+def sweep(kernel, dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+    """One sweep with the kernel of this scene: 0 the reference sweep, 2 / 3 the d-specialised ones.
+    dim: a tuple of length d (contact.narrow_phase)."""
+    if kernel == 2:
+        return sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
+    if kernel == 3:
+        return sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
+    return sweep_reference(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
+
+
+@jit
+def criterion(dsq, dmax, sum_pn, n_pos, use_max):
+    """The stopping rule (a robust form of seed eq. 27, which divides by a force that can vanish): the rms
+    (use_max False) or largest (True) impulse change of the last sweep over the mean normal impulse of the
+    contacts that carry one."""
+    if n_pos > 0:
+        change = math.sqrt(dmax) if use_max else math.sqrt(dsq / n_pos)
+        return change / (sum_pn / n_pos)
+    return 0.0 if dsq == 0.0 else np.inf
+
+
+@pjit
+def solve(n, kernel, dim, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu, relax, tangential,
+          tol, min_it, max_it, use_max):
+    """Nonlinear Gauss-Seidel to convergence: mutates C.P, v, w, cell.hdot, cell.hdot_raw.
+
+    Order: perm (empty: the contact order), alternately forward and backward when symmetric (symmetric
+    Gauss-Seidel). nblocks > 1: the strip blocks of strip_blocks (bstart (nblocks + 2,)) are swept
+    concurrently, then the interface contacts serially: every sweep is still an exact Gauss-Seidel sweep, so
+    the iterates equal the serial ones over perm bit for bit, for any thread count (the cell must not be a
+    body of the sweep then: the blocks would share it). part (nblocks, 4) is work space.
+    Stops after at least min_it sweeps when criterion(...) < tol. Returns (iterations, converged, criterion).
+    """
+    it = 0
+    crit = np.inf
+    converged = False
+    if n == 0:
+        return 0, True, 0.0
+    while it < max_it:
+        if nblocks > 1:
+            for b in numba.prange(nblocks):
+                r0, r1, r2, r3 = sweep(kernel, dim, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I, cell, mu,
+                                       relax, tangential)
+                part[b, 0] = r0
+                part[b, 1] = r1
+                part[b, 2] = r2
+                part[b, 3] = r3
+            dsq, dmax, sum_pn, n_pos = sweep(kernel, dim, bstart[nblocks], bstart[nblocks + 1], 1, perm, C, v, w, inv_m,
+                                             inv_I, cell, mu, relax, tangential)
+            for b in range(nblocks):  # fixed order: deterministic
+                dsq += part[b, 0]
+                dmax = max(dmax, part[b, 1])
+                sum_pn += part[b, 2]
+                n_pos += int(part[b, 3])
+        elif symmetric and it % 2 == 1:
+            dsq, dmax, sum_pn, n_pos = sweep(kernel, dim, n - 1, -1, -1, perm, C, v, w, inv_m, inv_I, cell, mu, relax,
+                                             tangential)
+        else:
+            dsq, dmax, sum_pn, n_pos = sweep(kernel, dim, 0, n, 1, perm, C, v, w, inv_m, inv_I, cell, mu, relax,
+                                             tangential)
+        it += 1
+        crit = criterion(dsq, dmax, sum_pn, n_pos, use_max)
+        if it >= min_it and crit < tol:
+            converged = True
+            break
+    return it, converged, crit
+
+
+@jit
+def strip_blocks(n, ci, cj, s, nblocks, perm, bstart):
+    """Order the n contacts for the block-parallel sweep: block b (< nblocks) holds the contacts whose two
+    grains both lie in the reduced strip b/nblocks <= s_x < (b+1)/nblocks, block nblocks the others
+    (interface). Blocks touch disjoint grains, so sweeping them concurrently is an exact Gauss-Seidel sweep
+    in the order (block 0, ..., block nblocks-1, interface). Stable (original order inside a block).
+    Mutates perm (n,) and bstart (nblocks + 2,). Returns the number of interface contacts."""
+    for b in range(nblocks + 2):
+        bstart[b] = 0
+    for k in range(n):
+        a = min(int(s[ci[k], 0] * nblocks), nblocks - 1)
+        c = min(int(s[cj[k], 0] * nblocks), nblocks - 1)
+        key = a if a == c else nblocks
+        bstart[key + 1] += 1
+    for b in range(nblocks + 1):
+        bstart[b + 1] += bstart[b]
+    fill = bstart[:nblocks + 1].copy()
+    for k in range(n):
+        a = min(int(s[ci[k], 0] * nblocks), nblocks - 1)
+        c = min(int(s[cj[k], 0] * nblocks), nblocks - 1)
+        key = a if a == c else nblocks
+        perm[fill[key]] = k
+        fill[key] += 1
+    return bstart[nblocks + 1] - bstart[nblocks]

@@ -1,0 +1,89 @@
+"""The phases of one time step, as functions over the state's arrays: the CPU (numba) backend.
+
+Each phase takes plain arrays and the small NamedTuples of cdsim/state.py (``Contacts``, ``CellBody``) and calls
+the kernels of cdsim/core; :class:`cdsim.step.Stepper` calls them in the order of the step's data flow
+(cdsim/step.py). A second backend (numba.cuda, say) provides the same functions; the Stepper takes the backend
+as a parameter and Run never sees it. A benchmark wraps a backend to time its phases (cdsim/bench_speed.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cdsim.core import contact, integrate, sweep
+from cdsim.core.cellbody import clip_cell_rate
+from cdsim.state import CellBody, Contacts, PairList
+
+#: the sweep kernel per dimension (cdsim/core/sweep.py); 0 is the generic reference sweep
+SWEEP_KERNEL = {2: 2, 3: 3}
+
+
+def kinetic(v, w, mass, inertia, K):
+    """K (d, d) <- sum m v'(x)v' about the centre-of-mass velocity; returns (KE_t, KE_r, total mass, max |v'|)."""
+    return integrate.kinetic_sums(v, w, mass, inertia, K)
+
+
+def free_velocities(v, L, dt):
+    """v <- v - dt L v: seed eq. (57) in the fluctuating frame (no bulk force in a fully periodic cell)."""
+    integrate.free_velocity(v, L, dt)
+
+
+def narrow_phase(pairs: PairList, C: Contacts, s, v, w, radius, inv_m, inv_I, h, hinv, hdot0, dt, alert, overlap_tol,
+                 e_n, e_t, mu, cell: CellBody):
+    """Active contacts (gap < alert) from the Verlet pairs, with their frames, targets, local W and warm start.
+    Returns (n_active, min gap, n_impacting)."""
+    return contact.narrow_phase(contact.DIM[s.shape[1]], pairs.n, pairs.pi, pairs.pj, pairs.shift, pairs.P,
+                                pairs.tangent, s, v, w, radius, inv_m, inv_I, h, hinv, hdot0, dt, alert, overlap_tol,
+                                e_n, e_t, mu, cell, C)
+
+
+def warm_start(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody) -> None:
+    """Apply the warm-start impulses to the grains and the cell, then clip the cell rate."""
+    contact.apply_warm_start(contact.DIM[v.shape[1]], n, C, v, w, inv_m, inv_I, cell)
+    clip_cell_rate(cell.hdot, cell.hdot_raw, cell.bound)
+
+
+def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, max_it, use_max, relax=1.0,
+          tangential=True, order=None, symmetric=False, blocks=None, kernel=None):
+    """Nonlinear Gauss-Seidel (cdsim/core/sweep.py). order: a contact permutation (default: the contact order);
+    blocks: (bstart, nblocks, part) of sweep.strip_blocks for the strip-parallel sweep; kernel: the sweep kernel
+    (default: the d-specialised one). Returns (iterations, converged, criterion)."""
+    d = v.shape[1]
+    perm = np.zeros(0, np.int64) if order is None else order
+    if blocks is None:
+        bstart, nblocks, part = np.zeros(2, np.int64), 1, np.zeros((1, 4))
+    else:
+        bstart, nblocks, part = blocks
+    k = SWEEP_KERNEL[d] if kernel is None else kernel
+    return sweep.solve(n, k, contact.DIM[d], perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu,
+                       relax, tangential, tol, min_it, max_it, use_max)
+
+
+def contact_report(n, C: Contacts, mu, v, w, hdot, dt, M):
+    """Residual, dissipation, overlaps and the impulse moment M (d, d) of the solved step (contact.contact_report)."""
+    return contact.contact_report(contact.DIM[v.shape[1]], n, C, mu, v, w, hdot, dt, M)
+
+
+def store_warm_start(n, C: Contacts, pairs: PairList) -> None:
+    contact.store_warm_start(contact.DIM[pairs.P.shape[1]], n, C, pairs.P, pairs.tangent)
+
+
+def integrate_positions(s, v, hinv_new, dt, wraps, image, disp, pairs: PairList) -> None:
+    """s <- s + dt h(t+dt)^-1 v (seed eqs. 70-71, cdsim/core/integrate.py), wrapped; pair shifts follow."""
+    if integrate.advance_positions(s, v, hinv_new, dt, wraps, image, disp):
+        integrate.update_pair_shifts(pairs.n, pairs.pi, pairs.pj, pairs.shift, wraps)
+
+
+def remap(s, Tinv, wraps, pairs: PairList, image) -> None:
+    """Modular remap h <- h T: s <- wrap(T^-1 s), image shifts and counters remapped (contacts unchanged)."""
+    integrate.remap_reduced(s, Tinv, wraps)
+    integrate.remap_pair_shifts(pairs.n, pairs.pi, pairs.pj, pairs.shift, Tinv, wraps)
+    image[:] = (Tinv @ image.T).T + wraps
+
+
+def remove_drift(v, mass) -> float:
+    return integrate.remove_drift(v, mass)
+
+
+def velocity_jump(v1, w1, v0, w0, mass, inertia) -> float:
+    return integrate.delta_kinetic(v1, w1, v0, w0, mass, inertia)
