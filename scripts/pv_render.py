@@ -194,7 +194,7 @@ def main(argv):
         lut.RescaleTransferFunction(0.0, vr[1])
     gd.SetScalarBarVisibility(view, True)
     bar = simple.GetScalarBar(lut, view)
-    bar.Title = "fluctuating speed"
+    bar.Title = "fluctuating speed [m/s]"
     bar.WindowLocation = "Any Location"
     bar.Orientation = "Vertical"
     bar.Position = [0.89, 0.25]

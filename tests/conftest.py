@@ -11,10 +11,6 @@ from helpers import case_dict  # noqa: E402
 def make_packed(out, tilt=0.0, n=180):
     """A jammed 2D packing (polydisperse disks, mu = 0.3) at p = 1e4 Pa from a stress-controlled
     compression of a gas, in a cell tilted by `tilt`: (case, state, run folder)."""
-    from cdsim.config import case_from_dict
-    from cdsim.io.checkpoint import load_state
-    from cdsim.run import run_case
-
     d = case_dict(
         simulation={"dimension": 2, "dt": 1e-4, "seed": 7},
         particles={"count": n, "density": 2600.0,
@@ -30,6 +26,15 @@ def make_packed(out, tilt=0.0, n=180):
     area = n * np.pi * (1e-3 ** 2 + 0.4e-3 ** 2 / 12) / 0.6
     L = float(np.sqrt(area))
     d["cell"] = {"h": [[L, tilt * L], [0.0, L]]}
+    return run_packed(d, out)
+
+
+def run_packed(d: dict, out):
+    """Run the compression case dict d into out: (case, final state, out)."""
+    from cdsim.config import case_from_dict
+    from cdsim.io.checkpoint import load_state
+    from cdsim.run import run_case
+
     case = case_from_dict(d)
     res = run_case(case, out)
     assert res.exit_code == 0, res.message
@@ -50,10 +55,6 @@ def packed_tilted(tmp_path_factory):
 def make_packed3d(out, n=160, mu=0.3):
     """A jammed 3D packing (polydisperse spheres) at p = 1e4 Pa from a compression of a gas by stress on the
     diagonal, the off-diagonal components held at zero rate, so that h stays diagonal: (case, state, folder)."""
-    from cdsim.config import case_from_dict
-    from cdsim.io.checkpoint import load_state
-    from cdsim.run import run_case
-
     comps = {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "zz": {"stress": 1e4},
              "xy": {"strain_rate": 0.0}, "xz": {"strain_rate": 0.0}, "yz": {"strain_rate": 0.0}}
     d = case_dict(
@@ -67,11 +68,7 @@ def make_packed3d(out, n=160, mu=0.3):
                  "control": comps}],
     )
     d["cell"] = {"packing_fraction": 0.3}
-    case = case_from_dict(d)
-    res = run_case(case, out)
-    assert res.exit_code == 0, res.message
-    st, _ = load_state(out / "checkpoint.h5")
-    return case, st, out
+    return run_packed(d, out)
 
 
 @pytest.fixture(scope="session")

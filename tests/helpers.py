@@ -33,6 +33,18 @@ def case_dict(**sections) -> dict:
     return base
 
 
+def from_packed(packed, stages, dim=2, seed=7, **sections):
+    """A case that starts from a session's jammed packing (its checkpoint, conftest.py), with new stages."""
+    _, _, run_dir = packed
+    sections = {"output": {"log_every": 1}, **sections}
+    d = case_dict(simulation={"dimension": dim, "dt": 1e-4, "seed": seed}, contact={"friction": 0.3},
+                  solver={"tolerance": 1e-4, "max_iterations": 5000}, **sections)
+    d["particles"] = {"from": str(run_dir / "checkpoint.h5")}
+    d["cell"] = {}
+    d["stages"] = stages
+    return case_from_dict(d)
+
+
 def make_case(**sections):
     return case_from_dict(case_dict(**sections))
 

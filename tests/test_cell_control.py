@@ -4,25 +4,13 @@
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import case_dict
+from helpers import case_dict, from_packed
 
 from cdsim.config import CaseError, case_from_dict
 from cdsim.io.checkpoint import load_state
 from cdsim.run import run_case
 
 P0 = 1.0e4
-
-
-def from_packed(packed, tmp_path, stages, **sections):
-    """A case that starts from the session's jammed packing (its checkpoint), with new stages."""
-    base, _, run_dir = packed
-    sections = {"output": {"log_every": 1}, **sections}
-    d = case_dict(simulation={"dimension": 2, "dt": 1e-4, "seed": 7}, contact={"friction": 0.3},
-                  solver={"tolerance": 1e-4, "max_iterations": 5000}, **sections)
-    d["particles"] = {"from": str(run_dir / "checkpoint.h5")}
-    d["cell"] = {}
-    d["stages"] = stages
-    return case_from_dict(d)
 
 
 def test_isotropic_compression_of_a_gas_reaches_p0(packed_state):
@@ -50,7 +38,7 @@ def test_isotropic_compression_of_a_gas_reaches_p0(packed_state):
 def test_biaxial_holds_sigma_xx(packed_state, tmp_path):
     stages = [{"name": "biaxial", "until": {"strain_yy": -0.03},
                "control": {"xx": {"stress": P0}, "yy": {"strain_rate": -0.5}, "xy": {"strain_rate": 0.0}}}]
-    case = from_packed(packed_state, tmp_path, stages)
+    case = from_packed(packed_state, stages)
     res = run_case(case, tmp_path / "run")
     assert res.exit_code == 0, res.message
     log = pd.read_csv(tmp_path / "run" / "log.csv")
@@ -64,7 +52,7 @@ def test_biaxial_holds_sigma_xx(packed_state, tmp_path):
 def test_simple_shear_through_remaps(packed_state, tmp_path):
     stages = [{"name": "shear", "until": {"strain_xy": 5.0},
                "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": P0}, "xy": {"strain_rate": 10.0}}}]
-    case = from_packed(packed_state, tmp_path, stages, output={"log_every": 1, "snapshot_every": 2000})
+    case = from_packed(packed_state, stages, output={"log_every": 1, "snapshot_every": 2000})
     res = run_case(case, tmp_path / "run")
     assert res.exit_code == 0, res.message
     log = pd.read_csv(tmp_path / "run" / "log.csv")
@@ -99,14 +87,14 @@ def test_energy_bookkeeping(packed_state, tmp_path, which):
     if which == "shear":
         stages = [{"name": "shear", "until": {"strain_xy": 0.3},
                    "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": P0}, "xy": {"strain_rate": 5.0}}}]
-        case = from_packed(packed_state, tmp_path, stages)
+        case = from_packed(packed_state, stages)
     else:
         # decompression-recompression: the cell first expands against a lower target, then recompresses
         stages = [{"name": "unload", "until": {"steps": 300},
                    "control": {"xx": {"stress": 0.2 * P0}, "yy": {"stress": 0.2 * P0}, "xy": {"stress": 0.0}}},
                   {"name": "reload", "until": {"steps": 600},
                    "control": {"xx": {"stress": P0}, "yy": {"stress": 2 * P0}, "xy": {"stress": 0.1 * P0}}}]
-        case = from_packed(packed_state, tmp_path, stages)
+        case = from_packed(packed_state, stages)
     res = run_case(case, tmp_path / "run")
     assert res.exit_code == 0, res.message
     log = pd.read_csv(tmp_path / "run" / "log.csv")

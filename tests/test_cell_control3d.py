@@ -3,7 +3,7 @@ balance of stress- and strain-controlled stages (seed §3.2, §4)."""
 
 import pandas as pd
 import pytest
-from helpers import case_dict
+from helpers import case_dict, from_packed
 
 from cdsim.config import COMPONENTS, case_from_dict
 from cdsim.run import run_case
@@ -11,17 +11,6 @@ from cdsim.run import run_case
 P0 = 1.0e4
 DIAG = ("xx", "yy", "zz")
 OFF = ("xy", "xz", "yz")
-
-
-def from_packed3d(packed, stages, **sections):
-    base, _, run_dir = packed
-    sections = {"output": {"log_every": 1}, **sections}
-    d = case_dict(simulation={"dimension": 3, "dt": 1e-4, "seed": 5}, contact={"friction": 0.3},
-                  solver={"tolerance": 1e-4, "max_iterations": 5000}, **sections)
-    d["particles"] = {"from": str(run_dir / "checkpoint.h5")}
-    d["cell"] = {}
-    d["stages"] = stages
-    return case_from_dict(d)
 
 
 def test_isotropic_compression_all_six_stress_controlled(tmp_path):
@@ -57,7 +46,7 @@ def test_true_triaxial_holds_the_lateral_stresses(packed3d):
     stages = [{"name": "triaxial", "until": {"strain_zz": -0.03},
                "control": {"xx": {"stress": P0}, "yy": {"stress": P0}, "zz": {"strain_rate": -0.5},
                            "xy": {"strain_rate": 0.0}, "xz": {"strain_rate": 0.0}, "yz": {"strain_rate": 0.0}}}]
-    case = from_packed3d(packed3d, stages)
+    case = from_packed(packed3d, stages, dim=3, seed=5)
     out = packed3d[2].parent / "triaxial"
     res = run_case(case, out)
     assert res.exit_code == 0, res.message
@@ -84,7 +73,7 @@ def test_energy_bookkeeping_3d(packed3d, which):
                   {"name": "reload", "until": {"steps": 500},
                    "control": {"xx": {"stress": P0}, "yy": {"stress": 2 * P0}, "zz": {"stress": 1.5 * P0},
                                "xy": {"stress": 0.1 * P0}, "xz": {"strain_rate": 0.0}, "yz": {"stress": 0.0}}}]
-    case = from_packed3d(packed3d, stages)
+    case = from_packed(packed3d, stages, dim=3, seed=5)
     out = packed3d[2].parent / f"energy_{which}"
     res = run_case(case, out)
     assert res.exit_code == 0, res.message
