@@ -125,52 +125,75 @@ def feasibility_problems(case: Case, base_dir: Path | None = None) -> list[tuple
         problems.append((where, f"the cell is {ws} wide but must be at least {needs} (two largest "
                                 f"diameters {4 * radius.max():.4g} + search margin {margin:.4g}): use more "
                                 "grains or a larger cell"))
-    elif dim == 2:
+    else:
         problems += _shear_width_problems(case, h, need, where)
     return problems
 
 
 def _shear_width_problems(case: Case, h: np.ndarray, need: float, where: str) -> list[tuple[str, str]]:
-    """A shear tilts the cell (up to h_xy / h_xx = 1/2 before each remap), which narrows it: a cell at the
+    """A shear tilts the cell (up to h_kl / h_kk = 1/2 before each remap), which narrows it: a cell at the
     minimum width would fail at the first rebuild of its shear stage (exit 1). Checked for the first stage
     that shears, when every stage before it (and the stage itself) keeps the diagonal of h fixed, so that
-    the cell's size is known."""
-    from cdsim.config import StrainRateControl
+    the cell's size is known. Any dimension: every sheared component kl reaches the tilt
+    |h_kl/h_kk| + gamma_kl h_ll/h_kk (gamma_kl the stage's strain of kl), capped at 1/2 by the remap; the other
+    tilts keep their value; the narrowest perpendicular width over the signs of the tilts is compared."""
+    import itertools
 
-    a, b, tau0 = float(h[0, 0]), float(h[1, 1]), float(h[0, 1] / h[0, 0])
+    from cdsim.config import COMPONENTS, StrainRateControl, component_index
+
+    d = case.dim
+    diag = [c for c in COMPONENTS[d] if c[0] == c[1]]
+    off = [c for c in COMPONENTS[d] if c[0] != c[1]]
     for k, stage in enumerate(case.stages):
         ctl = stage.control
-        fixed = all(isinstance(ctl[c], StrainRateControl) and ctl[c].strain_rate == 0.0 for c in ("xx", "yy"))
+        fixed = all(isinstance(ctl[c], StrainRateControl) and ctl[c].strain_rate == 0.0 for c in diag)
         if not fixed:
             return []
-        xy = ctl["xy"]
-        if isinstance(xy, StrainRateControl) and xy.strain_rate == 0.0:
+        sheared = [c for c in off if not (isinstance(ctl[c], StrainRateControl) and ctl[c].strain_rate == 0.0)]
+        if not sheared:
             continue
         u = stage.until
-        if not isinstance(xy, StrainRateControl) or not case.cell.remap:
-            gamma = math.inf
-        elif u.strain_xy is not None:
-            gamma = abs(u.strain_xy)
-        elif u.time is not None:
-            gamma = abs(xy.strain_rate) * u.time
-        elif u.steps is not None:
-            gamma = abs(xy.strain_rate) * (stage.dt or case.simulation.dt) * u.steps
-        else:
-            gamma = math.inf
-        # the remap brings the tilt back into [-1/2, 1/2] at the end of the step that passes it, so the
+        # the remap brings a tilt back into [-1/2, 1/2] at the end of the step that passes it, so the
         # detector (start of a step) never sees more than 1/2
         cap = 0.5
-        tau = min(abs(tau0) + gamma * b / a, cap if case.cell.remap else math.inf)
-        if not math.isfinite(tau):
-            return []
-        w = float(min(b, 1.0 / math.sqrt(1.0 / a ** 2 + tau ** 2 / b ** 2)))
+        tilts = {}
+        for c in off:
+            r, col = component_index(c)
+            tau0 = abs(float(h[r, col] / h[r, r]))
+            if c not in sheared:
+                tilts[c] = tau0
+                continue
+            x = ctl[c]
+            if not isinstance(x, StrainRateControl) or not case.cell.remap:
+                gamma = math.inf
+            elif u.strains().get(c) is not None:
+                gamma = abs(u.strains()[c])
+            elif u.time is not None:
+                gamma = abs(x.strain_rate) * u.time
+            elif u.steps is not None:
+                gamma = abs(x.strain_rate) * (stage.dt or case.simulation.dt) * u.steps
+            else:
+                gamma = math.inf
+            tau = min(tau0 + gamma * float(h[col, col] / h[r, r]), cap if case.cell.remap else math.inf)
+            if not math.isfinite(tau):
+                return []
+            tilts[c] = tau
+        w = math.inf
+        for signs in itertools.product((1.0, -1.0), repeat=len(off)):
+            hw = np.diag(np.diag(h)).astype(float)
+            for sgn, c in zip(signs, off, strict=True):
+                r, col = component_index(c)
+                hw[r, col] = sgn * tilts[c] * hw[r, r]
+            w = min(w, float(perpendicular_widths(hw).min()))
         if w < need:
             scale = need / w
             ws, needs = _width_text(w, need)
-            return [(where, f"stages.{k} shears the cell up to a tilt h_xy/h_xx = {tau:.3g}"
-                            f"{' (then remapped)' if tau == cap else ''}, which narrows it to {ws}, below the "
-                            f"minimum width {needs}: make the cell at least {scale:.6g} times larger "
-                            f"(e.g. h_xx = {a * scale:.7g}, h_yy = {b * scale:.7g})")]
+            tilt_text = ", ".join(f"h_{c}/h_{c[0]}{c[0]} = {tilts[c]:.3g}" for c in sheared)
+            remapped = " (then remapped)" if any(tilts[c] == cap for c in sheared) else ""
+            sizes = ", ".join(f"h_{c} = {float(h[component_index(c)]) * scale:.7g}" for c in diag)
+            return [(where, f"stages.{k} shears the cell up to a tilt {tilt_text}{remapped}, which narrows it to "
+                            f"{ws}, below the minimum width {needs}: make the cell at least {scale:.6g} times "
+                            f"larger (e.g. {sizes})")]
         return []
     return []
 

@@ -17,7 +17,8 @@ solver-level limitation (docs/hard-cases.md, reported to the solver's owner): it
 the table says "known limitation"; if it passes, the table says so loudly (the limitation is gone: update
 the docs). Exit status 0 if every other check passes and every known one still fails, 1 otherwise.
 
-Timings on 2 shared cores: --quick about 4 minutes, full about 1.5 hours (docs/hard-cases.md).
+Timings on 2 shared cores: --quick about 4 minutes (the six 3D cases, *_3d, about 1 minute of it), full
+about 1.5 hours (the 3D cases about 10 minutes) (docs/hard-cases.md).
 """
 
 from __future__ import annotations
@@ -83,7 +84,10 @@ def figure(case, what, measured) -> Check:
 # --------------------------------------------------------------------------- watching every step
 _PROBE_FIELDS = ("step", "stage", "max_overlap", "kinetic_energy", "cell_kinetic_energy", "iterations",
                  "converged", "n_active", "n_contacts", "n_impacting", "n_sliding", "p", "vmax", "phi",
-                 "ke_stage0", "work", "dissipation", "residual", "rate_limited")
+                 "ke_stage0", "work", "dissipation", "residual", "rate_limited",
+                 # every grain still there with its reduced coordinates in [0, 1), and the cell's narrowest
+                 # perpendicular width (the 3D cases check these; NaN when rechecking an older probe.npz)
+                 "n_grains", "s_min", "s_max", "width")
 
 
 class Probe:
@@ -94,7 +98,7 @@ class Probe:
         self.data: dict[str, np.ndarray] = {}
 
     def record(self, stepper, st, rep) -> None:
-        from cdsim.cell import stress_invariants
+        from cdsim.cell import perpendicular_widths, stress_invariants
 
         e = st.energy_stage
         self.rows.append((
@@ -102,7 +106,8 @@ class Probe:
             rep.converged, rep.n_active, rep.n_contacts, rep.n_impacting, rep.n_sliding,
             stress_invariants(rep.sigma)[0], float(np.abs(st.v).max()), stepper.packing_fraction(st),
             st.ke_stage0, e.work_stress + e.work_strain,
-            e.dissipation_friction + e.dissipation_inelastic + e.dissipation_cell, rep.residual, rep.rate_limited))
+            e.dissipation_friction + e.dissipation_inelastic + e.dissipation_cell, rep.residual, rep.rate_limited,
+            len(st.s), float(st.s.min()), float(st.s.max()), float(perpendicular_widths(st.h).min())))
 
     def finish(self) -> Probe:
         arr = np.array(self.rows, dtype=float).reshape(-1, len(_PROBE_FIELDS))
@@ -196,7 +201,8 @@ def run_hard(name: str, overrides: list[str], out: Path, toml: str | None = None
     if RECHECK:
         probe = Probe()
         with np.load(out / PROBE_FILE) as z:
-            probe.data = {k: z[k] for k in _PROBE_FIELDS}
+            n = len(z["step"])
+            probe.data = {k: z[k] if k in z.files else np.full(n, np.nan) for k in _PROBE_FIELDS}
         meta = json.loads((out / "summary.json").read_text())
         return Outcome(name, out, int(meta["exit_code"]), meta["message"], meta, probe, case,
                        float(json.loads((out / "probe_wall.json").read_text())["wall_s"]), overrides)
@@ -248,8 +254,9 @@ def coulomb_violation(o: Outcome, mu: float) -> float:
     worst = -math.inf
     for fr in o.snapshots():
         fn, ft = fr["normal_force"], fr["tangential_force"]
-        if len(fn):
-            worst = max(worst, float(np.max(np.abs(ft) - mu * fn) / np.mean(fn)))
+        if len(fn):  # 3D: f_t is the tangential force vector (nc, 3), its norm is what Coulomb bounds
+            ftn = np.abs(ft) if np.ndim(ft) == 1 else np.linalg.norm(ft, axis=1)
+            worst = max(worst, float(np.max(ftn - mu * fn) / np.mean(fn)))
     return worst
 
 
@@ -295,6 +302,53 @@ def wall(o: Outcome) -> Check:
     return figure(o.name, "steps / wall time [s]", f"{len(o.probe['step'])} / {o.wall_s:.0f}")
 
 
+def grains_check(o: Outcome) -> Check:
+    """No grain lost: the count stays the case's at every step and every reduced coordinate s is in [0, 1)."""
+    pr, n = o.probe, len(o.radius)
+    ok = bool(np.all(pr["n_grains"] == n) and pr["s_min"].min() >= 0.0 and pr["s_max"].max() < 1.0)
+    return check(o.name, "grains at every step / every s in [0, 1) (no grain lost)",
+                 f"{int(pr['n_grains'].min())}-{int(pr['n_grains'].max())} of {n}, s in "
+                 f"[{pr['s_min'].min():.3g}, 1 - {1.0 - pr['s_max'].max():.2g}]", f"= {n}, [0, 1)", ok)
+
+
+def width_check(o: Outcome) -> Check:
+    """The cell's narrowest perpendicular width at every step, in units of the minimum width
+    (2 largest diameters + the search margin) that detection needs."""
+    from cdsim.detect import min_width_required
+    from cdsim.initial import margin_for
+
+    need = min_width_required(o.radius, margin_for(o.case, o.radius))
+    w = float(np.min(o.probe["width"])) / need
+    return check(o.name, "narrowest cell width / (2 largest diameters + margin), every step", w, ">= 1", w >= 1.0)
+
+
+def stress_target_check(o: Outcome, stage: int, bound: float = 1e-2) -> Check:
+    """At the end of a stage, the largest |sigma_kl - target_kl| / p over its stress-controlled components
+    (the last log row of the stage: the stage-end row)."""
+    from cdsim.config import StressControl
+
+    log = o.log()
+    rows = log[log.stage_index == stage]
+    ctl = {k: c.stress for k, c in o.case.stages[stage].control.items() if isinstance(c, StressControl)}
+    if not len(rows):
+        return check(o.name, f"stress-controlled components at target, end of stage {stage}", "(no row)",
+                     f"< {bound:g}", False)
+    row = rows.iloc[-1]
+    dev = {k: abs(float(row[f"stress_{k}"]) - t) / float(row.p) for k, t in ctl.items()}
+    worst = max(dev, key=dev.get)
+    return check(o.name, f"max |sigma_kl - target| / p, stress-controlled {', '.join(ctl)} (end of stage {stage})",
+                 f"{dev[worst]:.3g} ({worst})", f"< {bound:g}", dev[worst] < bound)
+
+
+def checks_3d(o: Outcome, stage: int | None = None) -> list[Check]:
+    """The invariants every 3D case adds: no grain lost, the cell wide enough at every step, and (for a stage
+    that ends by equilibrium) every stress-controlled component at its target."""
+    out = [grains_check(o), width_check(o)]
+    if stage is not None:
+        out.insert(0, stress_target_check(o, stage))
+    return out
+
+
 # --------------------------------------------------------------------------- the cases
 CASES: dict[str, dict] = {}
 
@@ -311,8 +365,8 @@ def _size(size: str, quick, full):
 
 
 @hard_case("polydisperse_ratio10", "size ratio 10: equilibrium, p = target, overlaps / small diameter, rattlers")
-def case_polydisperse(size: str, root: Path) -> list[Check]:
-    o = run_hard("polydisperse_ratio10", _size(size, ["particles.count=160"], []), root / "polydisperse_ratio10")
+def case_polydisperse(size: str, root: Path, name: str = "polydisperse_ratio10", quick: int = 160) -> list[Check]:
+    o = run_hard(name, _size(size, [f"particles.count={quick}"], []), root / name)
     r = o.radius
     d_small = 2.0 * float(r.min())
     s = o.probe.stage(0)
@@ -322,19 +376,30 @@ def case_polydisperse(size: str, root: Path) -> list[Check]:
     rattlers = float(np.mean(z[small] < 2)) if len(small) else float("nan")
     large = np.flatnonzero(fr["radius"] >= 0.5 * r.max())
     p = o.case.stages[0].control["xx"].stress
+    whole = overlap_check(o, s["max_overlap"], 1e-2, "whole run", "small diameter", d_small)
+    at_rest = float(quarters(s["max_overlap"] / d_small)[1])
+    if o.case.dim == 3:
+        # the jamming transient of the 1000x lighter small spheres (finding 2 in 3D) is a known limitation; the
+        # packing at rest (last quarter of a stage that ends by equilibrium) is checked against the same bound.
+        # (A first version checked "once phi >= 0.99 final phi": at the full size the squeeze goes on while phi
+        # creeps its last 1 %, 13 steps at max_iterations after it, 1.6e-2; the window, not the bound, changed.)
+        whole.known = POLY_3D_TRANSIENT
+        rest = check(o.name, "max overlap / small diameter, last quarter (at rest)", at_rest, "< 0.01", at_rest < 1e-2)
+    else:
+        rest = figure(o.name, "max overlap / small diameter, last quarter (at rest)", at_rest)
     return [
         exit_check(o),
         end_check(o, 0, "equilibrium"),
         check(o.name, "final p / target", s["p"][-1] / p, "within 1 % of 1", abs(s["p"][-1] / p - 1) < 0.01),
-        overlap_check(o, s["max_overlap"], 1e-2, "whole run", "small diameter", d_small),
-        figure(o.name, "max overlap / small diameter, last quarter (at rest)",
-               float(quarters(s["max_overlap"] / d_small)[1])),
+        whole,
+        rest,
         check(o.name, "small grains with < 2 contacts (rattlers in the pores)", rattlers, "> 0.5", rattlers > 0.5),
         figure(o.name, "coordination of the large grains", float(z[large].mean()) if len(large) else float("nan")),
         figure(o.name, "final packing fraction", float(s["phi"][-1])),
         check(o.name, "steps at max_iterations (all in the jamming transient)", int((s["converged"] == 0).sum()),
               "< 5 % of steps", (s["converged"] == 0).mean() < 0.05),
         *energy_checks(o, 0, "compression", rate_limited_too=True),
+        *(checks_3d(o, 0) if o.case.dim == 3 else []),
         wall(o),
     ]
 
@@ -408,14 +473,19 @@ def case_mass_ratio(size: str, root: Path) -> list[Check]:
     ]
 
 
+MU10_CONVERGENCE = "Gauss-Seidel convergence degrades with mu (finding 3)"
+
+
 @hard_case("shear_friction", "mu = 0, 1, 10 under shear: Coulomb at every contact, q/p, mu = 0 frictionless")
-def case_shear_friction(size: str, root: Path) -> list[Check]:
-    base = _size(size, ["particles.count=60", "stages.1.until.strain_xy=0.3", "output.snapshot_every=500"], [])
+def case_shear_friction(size: str, root: Path, case: str = "shear_friction", quick: int = 60,
+                        quick_strain: float = 0.3, known_unconverged: dict | None = None) -> list[Check]:
+    known_unconverged = {10.0: MU10_CONVERGENCE} if known_unconverged is None else known_unconverged
+    base = _size(size, [f"particles.count={quick}", f"stages.1.until.strain_xy={quick_strain}",
+                        "output.snapshot_every=500"], [])
     out, qp = [], {}
     for mu in (0.0, 1.0, 10.0):
-        name = f"shear_friction mu={mu:g}"
-        o = run_hard(name, base + [f"contact.friction={mu}"], root / "shear_friction" / f"mu={mu:g}",
-                     toml="shear_friction")
+        name = f"{case} mu={mu:g}"
+        o = run_hard(name, base + [f"contact.friction={mu}"], root / case / f"mu={mu:g}", toml=case)
         sh = o.probe.stage(1)
         log = o.log()
         lsh = log[log.stage_index == 1]
@@ -431,8 +501,9 @@ def case_shear_friction(size: str, root: Path) -> list[Check]:
             figure(name, "steady q/p (2nd half of the shear)", qp[mu]),
             figure(name, "mean iterations (shear)", float(sh["iterations"].mean())),
             check(name, "shear steps at max_iterations", unconv, "< 0.2", unconv < 0.2,
-                  known=("Gauss-Seidel convergence degrades with mu (finding 3)" if mu == 10.0 else "")),
+                  known=known_unconverged.get(mu, "")),
             *energy_checks(o, 1, "shear"),
+            *(checks_3d(o, 0) if o.case.dim == 3 else []),
         ]
         if mu == 0.0:
             out.append(check(name, "friction dissipation (whole run) [J/m]",
@@ -441,21 +512,21 @@ def case_shear_friction(size: str, root: Path) -> list[Check]:
         if mu == 10.0:
             frac = float(sh["n_sliding"].sum() / max(1.0, sh["n_contacts"].sum()))
             out.append(check(name, "sliding / force-bearing contacts (shear)", frac, "< 0.05", frac < 0.05))
-    out.append(check("shear_friction", "steady q/p: mu = 0 below mu = 1 and mu = 10",
+    out.append(check(case, "steady q/p: mu = 0 below mu = 1 and mu = 10",
                      f"{qp[0.0]:.3f} < {qp[1.0]:.3f}, {qp[10.0]:.3f}", "-", qp[0.0] < min(qp[1.0], qp[10.0])))
     return out
 
 
 @hard_case("elastic_gas", "e_n = 1 gas, fixed cell: kinetic energy over thousands of collisions, never created")
-def case_elastic_gas(size: str, root: Path) -> list[Check]:
+def case_elastic_gas(size: str, root: Path, case: str = "elastic_gas", quick: tuple = (200, 4000)) -> list[Check]:
     from cdsim.io.checkpoint import load_state
 
     out = []
     variants = [("dt", [])] + _size(size, [], [("dt/4", ["simulation.dt=2.5e-5"])])
     for label, extra in variants:
-        name = f"elastic_gas {label}"
-        o = run_hard(name, _size(size, ["particles.count=200", "stages.0.until.steps=4000"], []) + extra,
-                     root / "elastic_gas" / label.replace("/", "_"), toml="elastic_gas")
+        name = f"{case} {label}"
+        o = run_hard(name, _size(size, [f"particles.count={quick[0]}", f"stages.0.until.steps={quick[1]}"], [])
+                     + extra, root / case / label.replace("/", "_"), toml=case)
         s = o.probe.stage(0)
         st = load_state(o.out / "checkpoint.h5")[0]
         ke0 = float(s["ke_stage0"][0])
@@ -465,7 +536,7 @@ def case_elastic_gas(size: str, root: Path) -> list[Check]:
         n_coll = int(s["n_impacting"].sum())
         lossy = int(np.sum(np.diff(ke) < -1e-9 * ke0))
         v_rms = math.sqrt(2 * ke0 / st.mass.sum())
-        mom = float(np.abs((st.mass[:, None] * st.v).sum(0)).max() / (st.mass.sum() * v_rms))
+        mom = float(np.abs((st.mass[:, None] * st.v).sum(0)).max() / (st.mass.sum() * v_rms))  # every axis
         dt = o.case.simulation.dt
         out += [
             exit_check(o),
@@ -479,6 +550,7 @@ def case_elastic_gas(size: str, root: Path) -> list[Check]:
             figure(name, "steps that lost energy (three-body events)", lossy),
             check(name, "total momentum / (M v_rms)", mom, "< 1e-12", mom < 1e-12),
             overlap_check(o, s["max_overlap"], 1e-6, "whole run"),
+            *([grains_check(o)] if o.case.dim == 3 else []),
             wall(o),
         ]
     return out
@@ -509,8 +581,9 @@ def case_dense(size: str, root: Path) -> list[Check]:
 
 
 @hard_case("dilute_to_jamming", "phi 0.05 -> jammed under stress control: no collapse, no undamped oscillation")
-def case_dilute(size: str, root: Path) -> list[Check]:
-    o = run_hard("dilute_to_jamming", _size(size, ["particles.count=150"], []), root / "dilute_to_jamming")
+def case_dilute(size: str, root: Path, name: str = "dilute_to_jamming", quick: int = 150,
+                jammed: tuple = (0.78, 0.86)) -> list[Check]:
+    o = run_hard(name, _size(size, [f"particles.count={quick}"], []), root / name)
     s = o.probe.stage(0)
     p = s["p"] / o.case.stages[0].control["xx"].stress
     tail = p[int(0.9 * len(p)):]
@@ -518,7 +591,8 @@ def case_dilute(size: str, root: Path) -> list[Check]:
     return [
         exit_check(o),
         end_check(o, 0, "equilibrium"),
-        check(o.name, "final packing fraction", phi_end, "in [0.78, 0.86] (jammed)", 0.78 <= phi_end <= 0.86),
+        check(o.name, "final packing fraction", phi_end, f"in [{jammed[0]:g}, {jammed[1]:g}] (jammed)",
+              jammed[0] <= phi_end <= jammed[1]),
         check(o.name, "largest packing fraction reached", float(s["phi"].max()), "<= final + 0.01 (no collapse)",
               s["phi"].max() <= phi_end + 0.01),
         overlap_check(o, s["max_overlap"], 1e-3, "whole run"),
@@ -527,24 +601,32 @@ def case_dilute(size: str, root: Path) -> list[Check]:
         figure(o.name, "rate-limited steps (cell.max_strain_rate bound)", int(s["rate_limited"].sum())),
         figure(o.name, "time to equilibrium [s]", float(o.summary["stages"][0]["time"])),
         *energy_checks(o, 0, "compression", rate_limited_too=True),
+        *(checks_3d(o, 0) if o.case.dim == 3 else []),
         wall(o),
     ]
 
 
+def _cubic(w: float, d: int) -> str:
+    """A --set value for a d x d diagonal cell of width w."""
+    return "[" + ", ".join("[" + ", ".join(repr(w) if i == j else "0.0" for j in range(d)) + "]"
+                           for i in range(d)) + "]"
+
+
 @hard_case("tiny_cell", "2-4 grains in the smallest allowed cells: sheared through remaps, and fixed")
-def case_tiny(size: str, root: Path) -> list[Check]:
+def case_tiny(size: str, root: Path, case: str = "tiny_cell", dim: int = 2, sheared: tuple = (2, 3, 4),
+              fixed_counts: tuple = (2, 4), fixed_steps: int = 3000, known_shear_refusal: str = "") -> list[Check]:
     from cdsim.config import load_case
     from cdsim.initial import feasibility_problems
 
     out = []
-    fixed_h = "cell.h=[[4.5000001e-3, 0.0], [0.0, 4.5000001e-3]]"
-    fixed = [fixed_h, "stages.0.control.xy={strain_rate=0.0}", "stages.0.until={steps=3000}"]
+    fixed_h = f"cell.h={_cubic(4.5000001e-3, dim)}"
+    fixed = [fixed_h, "stages.0.control.xy={strain_rate=0.0}", f"stages.0.until={{steps={fixed_steps}}}"]
     runs = [(f"n={n} shear", [f"particles.count={n}"] + _size(size, ["stages.0.until.strain_xy=1.5"], []))
-            for n in (2, 3, 4)]
-    runs += [(f"n={n} fixed 4.5 mm", [f"particles.count={n}"] + fixed) for n in (2, 4)]
+            for n in sheared]
+    runs += [(f"n={n} fixed 4.5 mm", [f"particles.count={n}"] + fixed) for n in fixed_counts]
     for label, ov in runs:
-        name = f"tiny_cell {label}"
-        o = run_hard(name, ov, root / "tiny_cell" / label.replace(" ", "_"), toml="tiny_cell")
+        name = f"{case} {label}"
+        o = run_hard(name, ov, root / case / label.replace(" ", "_"), toml=case)
         s = o.probe.stage(0)
         target = o.case.stages[0].until.strain_xy
         out += [
@@ -552,29 +634,34 @@ def case_tiny(size: str, root: Path) -> list[Check]:
             check(name, "collisions", int(s["n_impacting"].sum()), ">= 1", s["n_impacting"].sum() >= 1),
             overlap_check(o, s["max_overlap"], 1e-3, "whole run"),
             *energy_checks(o, 0, "stage"),
+            *(checks_3d(o) if dim == 3 else []),
         ]
         if target is not None:
             out.append(check(name, "remaps", int(o.summary["remaps"]), f"= {math.floor(target + 0.5)}",
                              o.summary["remaps"] == math.floor(target + 0.5)))
-    for label, ov, key in [("fixed cell 4.5 mm - 2e-8", ["cell.h=[[4.5e-3, 0.0], [0.0, 4.5e-3]]", *fixed[1:]],
-                            "cell.h"),
-                           ("4.5 mm cell with the shear stage", [fixed_h], "cell.h")]:
-        probs = feasibility_problems(load_case(HARD / "tiny_cell.toml", ov), HARD)
-        text = "; ".join(f"{a}: {b}" for a, b in probs)
-        out.append(check("tiny_cell", f"refused by validation: {label}", text[:90] + ("..." if len(text) > 90 else ""),
-                         f"exit 2 naming {key}", any(a == key for a, _ in probs)))
-    o = run_hard("tiny_cell compress", ["stages.0.control.xx={stress=1e4}", "stages.0.control.yy={stress=1e4}",
-                                        "stages.0.until={time=1.0}"], root / "tiny_cell" / "compress", toml="tiny_cell")
-    out.append(check("tiny_cell", "stress-controlled compression of the tiny cell",
+    for label, ov, key, known in [("fixed cell 4.5 mm - 2e-8", [f"cell.h={_cubic(4.5e-3, dim)}", *fixed[1:]],
+                                   "cell.h", ""),
+                                  ("4.5 mm cell with the shear stage", [fixed_h], "cell.h", known_shear_refusal)]:
+        probs = feasibility_problems(load_case(HARD / f"{case}.toml", ov), HARD)
+        text = "; ".join(f"{a}: {b}" for a, b in probs) or "(accepted)"
+        out.append(check(case, f"refused by validation: {label}", text[:90] + ("..." if len(text) > 90 else ""),
+                         f"exit 2 naming {key}", any(a == key for a, _ in probs), known))
+    if known_shear_refusal:  # what the accepted case does instead: exit 1 at the first rebuild of the shear
+        o = run_hard(f"{case} 4.5 mm shear", ["particles.count=2", fixed_h, "stages.0.until.strain_xy=0.5"],
+                     root / case / "shear_4.5mm", toml=case)
+        out.append(figure(case, "the accepted 4.5 mm shear case, run", f"exit {o.exit_code}: {o.message[:70]}..."))
+    diag = [f"stages.0.control.{c}={{stress=1e4}}" for c in ("xx", "yy", "zz")[:dim]]
+    o = run_hard(f"{case} compress", diag + ["stages.0.until={time=1.0}"], root / case / "compress", toml=case)
+    out.append(check(case, "stress-controlled compression of the tiny cell",
                      f"exit {o.exit_code}: {o.message[:70]}...", "exit 1, message names the width",
                      o.exit_code == 1 and "wide" in o.message))
     return out
 
 
 @hard_case("shear_to_50", "simple shear to gamma = 50: remaps, |h_xy| <= h_xx/2, no drift of q/p and phi")
-def case_shear50(size: str, root: Path) -> list[Check]:
-    o = run_hard("shear_to_50", _size(size, ["particles.count=40", "stages.1.until.strain_xy=6.0"], []),
-                 root / "shear_to_50")
+def case_shear50(size: str, root: Path, name: str = "shear_to_50", quick: tuple = (40, 6.0)) -> list[Check]:
+    o = run_hard(name, _size(size, [f"particles.count={quick[0]}", f"stages.1.until.strain_xy={quick[1]}"], []),
+                 root / name)
     log = o.log()
     sh = log[log.stage_index == 1]
     target = float(o.case.stages[1].until.strain_xy)
@@ -584,6 +671,9 @@ def case_shear50(size: str, root: Path) -> list[Check]:
     phi = sh.packing_fraction.to_numpy()
     s = o.probe.stage(1)
     tilt = float((sh.h_xy.abs() / sh.h_xx).max())
+    # 3D: the other two tilts (h_xz / h_xx, h_yz / h_yy; constant here: their strain rates are 0) stay reduced too
+    tilts = (float(max((log.h_xz.abs() / log.h_xx).max(), (log.h_yz.abs() / log.h_yy).max()))
+             if o.case.dim == 3 else 0.0)
     # the tilt without remaps is tau0 + gamma h0_yy / h0_xx (h = F h0, F_xx = 1, F_xy = gamma; h0 the cell at
     # the start of the shear, the last row of the compression), and a remap happens each time it passes
     # k + 1/2; h0_yy / h0_xx is not 1 after a stress-controlled compression (52 remaps for gamma = 50 here)
@@ -598,6 +688,8 @@ def case_shear50(size: str, root: Path) -> list[Check]:
         check(o.name, "remaps", int(o.summary["remaps"]), f"= {expected_remaps}",
               o.summary["remaps"] == expected_remaps),
         check(o.name, "max |h_xy| / h_xx (log rows)", tilt, "<= 0.5 + 1e-3", tilt <= 0.5 + 1e-3),
+        *([check(o.name, "max |h_xz| / h_xx, |h_yz| / h_yy (log rows)", tilts, "<= 0.5 + 1e-3",
+                 tilts <= 0.5 + 1e-3)] if o.case.dim == 3 else []),
         check(o.name, "mean q/p, 2nd vs 4th quarter of the shear",
               f"{qp[q1:len(sh) // 2].mean():.3f} vs {qp[q3:].mean():.3f}", "differ < 0.05",
               abs(qp[q1:len(sh) // 2].mean() - qp[q3:].mean()) < 0.05),
@@ -607,6 +699,7 @@ def case_shear50(size: str, root: Path) -> list[Check]:
         overlap_check(o, s["max_overlap"], 1e-2, "shear"),
         growth_check(o, s["max_overlap"], "shear"),
         *energy_checks(o, 1, "shear"),
+        *(checks_3d(o, 0) if o.case.dim == 3 else []),
         wall(o),
     ]
 
@@ -666,6 +759,66 @@ def case_max_iter(size: str, root: Path) -> list[Check]:
     ]
 
 
+# --------------------------------------------------------------------------- the 3D cases (issue 12)
+# The same cases and checks on spheres (configs/hard/<name>_3d.toml, every component of the 3x3 cell
+# controlled), plus the invariants of checks_3d: no grain lost (every s in [0, 1) at every step), the cell
+# wide enough at every step, and every stress-controlled component at its target at the end of a compression.
+
+POLY_3D_TRANSIENT = ("solver limitation (finding 10, finding 2 in 3D): in the jamming transient the 1000x lighter "
+                     "small spheres are squeezed between large ones in steps at max_iterations and overlap up to "
+                     "12-14 % of their diameter for a step before the pull-back; < 1 % at rest")
+MU_CONVERGENCE_3D = ("Gauss-Seidel convergence in 3D with friction (finding 7): most steps of the frictional "
+                     "3D shear stop at max_iterations = 2000 at solver.tolerance = 1e-4")
+
+
+@hard_case("polydisperse_ratio10_3d", "3D size ratio 10 (mass ratio 1000): equilibrium, every stress at target, "
+                                      "overlaps / small diameter, rattlers")
+def case_polydisperse_3d(size: str, root: Path) -> list[Check]:
+    return case_polydisperse(size, root, "polydisperse_ratio10_3d", quick=QUICK_3D["polydisperse_ratio10_3d"])
+
+
+@hard_case("shear_friction_3d", "3D mu = 0, 1, 10 under shear: Coulomb |f_t| <= mu f_n (vector), q/p, mu = 0")
+def case_shear_friction_3d(size: str, root: Path) -> list[Check]:
+    n, g = QUICK_3D["shear_friction_3d"]
+    return case_shear_friction(size, root, "shear_friction_3d", quick=n, quick_strain=g,
+                               known_unconverged={1.0: MU_CONVERGENCE_3D, 10.0: MU_CONVERGENCE_3D})
+
+
+@hard_case("elastic_gas_3d", "3D e_n = 1 gas, fixed cell: kinetic energy over thousands of collisions")
+def case_elastic_gas_3d(size: str, root: Path) -> list[Check]:
+    return case_elastic_gas(size, root, "elastic_gas_3d", quick=QUICK_3D["elastic_gas_3d"])
+
+
+@hard_case("dilute_to_jamming_3d", "3D phi 0.05 -> jammed under stress control (6 components): no collapse")
+def case_dilute_3d(size: str, root: Path) -> list[Check]:
+    # jammed range of frictional spheres: from random loose packing (~0.55, mu -> infinity) to random close
+    # packing (~0.64, mu = 0); mu = 0.3 jams near 0.59-0.62 (Silbert 2010; Agnolin & Roux 2007)
+    return case_dilute(size, root, "dilute_to_jamming_3d", quick=QUICK_3D["dilute_to_jamming_3d"],
+                       jammed=(0.55, 0.65))
+
+
+@hard_case("tiny_cell_3d", "3D: 2-8 spheres in the smallest allowed cubic cells: sheared through remaps, fixed")
+def case_tiny_3d(size: str, root: Path) -> list[Check]:
+    return case_tiny(size, root, "tiny_cell_3d", dim=3, sheared=(2, 4, 8), fixed_counts=(2, 8),
+                     fixed_steps=QUICK_3D["tiny_cell_3d"] if size == "quick" else 3000)
+
+
+@hard_case("shear_to_20_3d", "3D simple shear to gamma = 20: remaps, every tilt <= 1/2, no drift of q/p and phi")
+def case_shear20_3d(size: str, root: Path) -> list[Check]:
+    return case_shear50(size, root, "shear_to_20_3d", quick=QUICK_3D["shear_to_20_3d"])
+
+
+#: the --quick sizes of the 3D cases (count, and strain / steps where the case has one)
+QUICK_3D = {
+    "polydisperse_ratio10_3d": 100,
+    "shear_friction_3d": (60, 0.15),
+    "elastic_gas_3d": (200, 3000),
+    "dilute_to_jamming_3d": 100,
+    "tiny_cell_3d": 1500,
+    "shear_to_20_3d": (60, 3.0),
+}
+
+
 # --------------------------------------------------------------------------- driver
 def run_cases(size: str, names: list[str] | None = None, root: Path | None = None, echo=print) -> list[Check]:
     root = Path(root or ROOT / "runs" / "hard") / size
@@ -710,7 +863,7 @@ def main(argv=None) -> int:
     RECHECK = a.recheck
     if a.list:
         for k, v in CASES.items():
-            print(f"{k:<22} {v['checks']}")
+            print(f"{k:<24} {v['checks']}")
         return 0
     if a.prepare:
         print(f"wrote {prepare_mass_ratio_state(a.out / 'states' / 'mass_ratio_1000.h5')}")

@@ -63,3 +63,25 @@ def test_tiny_cell_finds_pairs_through_every_image_3d():
     det.rebuild(st, 0.3)
     got = pair_set(st.pairs.pi, st.pairs.pj, st.pairs.shift, st.pairs.n)
     assert got == {(0, 1, (0, 0, 0)), (0, 1, (-1, 0, 0))}
+
+
+def test_collapsing_small_gas_caps_the_margin_instead_of_failing(tmp_path):
+    """60 spheres collapsing under stress control: the speed-driven search margin would need a cell wider
+    than this one for a few steps (docs/hard-cases.md, finding 9). The Stepper caps the margin by the room the
+    cell leaves (rebuilding more often) as long as it covers the alert distance: the run goes on, and no
+    contact is missed (overlaps stay within the allowance)."""
+    from cdsim.config import load_case
+    from cdsim.run import run_case
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    case = load_case(root / "configs" / "hard" / "shear_friction_3d.toml",
+                     ["particles.count=60", "cell.packing_fraction=0.3", "contact.friction=0.0",
+                      "stages=[{until={time=0.01}, control={xx={stress=1e4}, "
+                      "yy={stress=1e4}, zz={stress=1e4}, xy={stress=0.0}, xz={stress=0.0}, yz={stress=0.0}}}]"])
+    res = run_case(case, tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    import pandas as pd
+
+    log = pd.read_csv(tmp_path / "run" / "log.csv")
+    assert log["max_overlap"].max() < 2e-3 * 2e-3  # < 1e-3 <d> (allowance max(1e-4, tol) <d>, tol 1e-4)
+    assert log["packing_fraction"].iloc[-1] > 0.5
