@@ -1,26 +1,29 @@
-"""Speed benchmark (issue 6): dense packings under quasi-static simple shear, N = 10^3 .. 10^5.
+"""Speed benchmark (issues 6 and 12): dense packings under quasi-static simple shear, N = 10^3 .. 10^5, disks or
+spheres.
 
-``cdsim bench speed [--quick] [--out DIR] [--sizes ...]`` (or ``python scripts/bench_speed.py``) writes
-speed.md and speed.csv (one row per N, one row per variant measurement) into the report folder.
+``cdsim bench speed [--dimension 3] [--quick] [--out DIR] [--sizes ...]`` (or ``python scripts/bench_speed.py``)
+writes speed.md and speed.csv (one row per N, one row per variant measurement) into the report folder.
 
-Scene: bidisperse-ish disks (radius uniform in [0.8, 1.2] mm, density 2600), mu = 0.5, dt = 2e-4 s,
-solver tolerance from the config default, simple shear fully strain-controlled (xx, yy fixed, xy at
-1 /s, inertial number I ~ 1e-3: 5000 steps per unit strain).
+Scene: grains of radius uniform in [0.8, 1.2] mm, density 2600, mu = 0.5, dt = 2e-4 s, solver tolerance from
+the config default, simple shear at an xy rate of 1 /s (inertial number I ~ 1e-3: 5000 steps per unit
+strain). 2D: fully strain-controlled (xx, yy fixed). 3D: at constant sigma_yy = 1e4 Pa (yy stress-controlled,
+so the cell is a body of the sweep), xx, zz, xz, yz fixed.
 
-Preparation (cached in <out>/packings, reused): a gas at packing fraction 0.8 from the generator,
-compressed isotropically at p = 1e4 Pa (stress-controlled, a few hundred steps) and sheared for a few
-hundred steps under the benchmark controls. This is a dense sheared packing (phi ~ 0.82-0.84, Z ~ 3),
-not a steady state; the rate of contacts updates and the detection cost depend on density and contact
-count, not on strain history. N = 10^5 uses fewer preparation steps (--quick: fewer everywhere).
+Preparation (cached in <out>/packings, reused): a gas from the generator (packing fraction 0.8 in 2D, 0.4 in
+3D), compressed isotropically at p = 1e4 Pa (every component stress-controlled, 300 steps) and sheared for
+200 steps under the benchmark controls: a dense sheared packing at the frictional jamming density of its
+pressure (2D phi ~ 0.81, Z ~ 2.4; 3D phi ~ 0.58, Z ~ 4.2), not a steady state. N = 10^5 is the 10^4 packing
+tiled (TILED), sheared 10 steps: a direct preparation costs more than the whole benchmark.
 
 Everything is measured through Stepper.step (cdsim/step.py) with a wrapped backend: :class:`TimedPhases`
 forwards every phase function of cdsim/phases.py, times them (and the neighbour-list rebuilds of the
 Stepper's detector) and counts warm-started contacts from the Contacts arrays (P_n > 0 after the narrow
-phase, and still > 0 after the solve). Variant comparisons are interleaved in one process on the same
-captured contact problems (:class:`CapturePhases`: copies of the Contacts, velocities and cell the solve
-phase received), so that the machine's noise (a shared 2-core box) hits them alike; medians of repeats are
-reported. The functions take the dimension from the state (d = 2 or 3) where it costs nothing; the
-d = 2 specialised detection kernels are measured in 2D only.
+phase, and still > 0 after the solve). Times are process CPU time (wall time is reported beside it): on a
+shared machine the wall time also counts the time slices other processes take. Variant comparisons are
+interleaved in one process on the same captured contact problems (:class:`CapturePhases`: copies of the
+Contacts, velocities and cell the solve phase received), so that the machine's noise (a shared 2-core box)
+hits them alike; medians of repeats are reported. The d = 2 specialised and parallel detection kernels and the
+2-thread paths are measured in 2D only.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ PREP: dict = {}
 #: problems (3D: time on a 2-core machine)
 FRICTIONLESS_MAX = {2: 10000, 3: 1000}
 ACCELERATORS_MAX = {2: 10000, 3: 1000}
-VARIANTS_MAX = {2: 100000, 3: 10000}
+VARIANTS_MAX = {2: 100000, 3: 100000}
 #: the phase functions of a backend (cdsim/phases.py), all forwarded and timed by TimedPhases
 PHASES = ("kinetic", "free_velocities", "narrow_phase", "warm_start", "solve", "contact_report", "store_warm_start",
           "integrate_positions", "remap", "remove_drift", "velocity_jump")
@@ -189,20 +192,21 @@ def tile(st, *reps: int):
     m = p.n
     pi, pj, sh = p.pi[:m].astype(np.int64), p.pj[:m].astype(np.int64), p.shift[:m].astype(np.int64)
     stride = np.concatenate([[1], np.cumprod(R[:-1])])
-    new_i, new_j, new_s = [], [], []
+    new_i, new_j, new_s, swaps = [], [], [], []
     for c, a in enumerate(cps):
         a2 = a[None, :] + sh
         cj = ((a2 % R) * stride).sum(1)
         gi = c * n + pi
         gj = cj * n + pj
         gs = a2 // R
-        swap = gi > gj   # keep pi < pj: the same pair seen from j (impulse components unchanged)
+        swap = gi > gj   # keep pi < pj: the same pair seen from j (its warm start: _swapped_warm_start)
         gi2 = np.where(swap, gj, gi)
         gj2 = np.where(swap, gi, gj)
         gs[swap] *= -1
         new_i.append(gi2)
         new_j.append(gj2)
         new_s.append(gs)
+        swaps.append(swap)
     pairs = PairList.empty(d, int(K * m * 1.3) + 16)
     M = K * m
     pairs.pi[:M] = np.concatenate(new_i)
@@ -210,6 +214,7 @@ def tile(st, *reps: int):
     pairs.shift[:M] = np.concatenate(new_s)
     pairs.P[:M] = rep(p.P[:m])
     pairs.tangent[:M] = rep(p.tangent[:m])
+    _swapped_warm_start(pairs, np.concatenate(swaps))
     pairs.n = M
     pairs.margin = p.margin
     h = st.h @ D
@@ -221,18 +226,9 @@ def tile(st, *reps: int):
     return out
 
 
-def renumber_by_bin(st):
-    """A copy of st with the grains renumbered in cell-list bin order (neighbours close in memory), pairs
-    and impulses carried over. The run's own numbering is the generator's (random in space)."""
-    from cdsim.cell import perpendicular_widths
-    from cdsim.core.broadphase import bin_particles
-
+def renumber(st, order):
+    """A copy of st with grain order[k] renumbered k, pairs and warm-start impulses carried over."""
     out = clone(st)
-    cutoff = 2.0 * float(st.radius.max()) + st.pairs.margin
-    nbins = np.maximum(1, np.floor(perpendicular_widths(st.h) / cutoff)).astype(np.int64)
-    bin_of = np.zeros(st.n, np.int64)
-    order = np.zeros(st.n, np.int64)
-    bin_particles(st.s, nbins, bin_of, np.zeros(int(np.prod(nbins)) + 1, np.int64), order)
     inv = np.empty(st.n, np.int64)
     inv[order] = np.arange(st.n)
     for k in ("s", "v", "w", "radius", "mass", "inertia", "ids", "image", "disp"):
@@ -244,24 +240,50 @@ def renumber_by_bin(st):
     p.pi[:m] = np.where(swap, b, a)
     p.pj[:m] = np.where(swap, a, b)
     p.shift[:m][swap] *= -1
+    _swapped_warm_start(p, swap)
     return out
 
 
-def locality(case, st, repeats: int) -> dict:
-    """ns per contact update of the default solve: the generator's numbering vs grains renumbered by bin,
-    on the first captured problems of each (interleaved repeats)."""
-    st2 = renumber_by_bin(st)
-    pa = capture_problems(case, st, 2)
-    pb_ = capture_problems(case, st2, 2)
-    ta, tb = [], []
+def _swapped_warm_start(pairs, swap) -> None:
+    """The warm start of pairs seen from the other grain (rows ``swap`` of the first len(swap)): the normal and the
+    world impulse flip; 2D: t = z x n flips too, so (P_n, P_t) is unchanged; 3D: t1 is kept (it spans the same
+    tangent plane), t2 = n x t1 flips, so P_t1 changes sign and P_t2 does not."""
+    if pairs.P.shape[1] == 3:
+        m = swap.shape[0]
+        pairs.P[:m, 1][swap] *= -1.0
+
+
+def renumber_by_bin(st):
+    """A copy of st with the grains renumbered in cell-list bin order (neighbours close in memory), pairs
+    and impulses carried over. The run's own numbering is the generator's (random in space)."""
+    from cdsim.cell import perpendicular_widths
+    from cdsim.core.broadphase import bin_particles
+
+    cutoff = 2.0 * float(st.radius.max()) + st.pairs.margin
+    nbins = np.maximum(1, np.floor(perpendicular_widths(st.h) / cutoff)).astype(np.int64)
+    bin_of = np.zeros(st.n, np.int64)
+    order = np.zeros(st.n, np.int64)
+    bin_particles(st.s, nbins, bin_of, np.zeros(int(np.prod(nbins)) + 1, np.int64), order)
+    return renumber(st, order)
+
+
+def locality(case, st, repeats: int, random_order: bool = False) -> dict:
+    """ns per contact update of the default solve: the packing's numbering (the generator's, random in space;
+    a tiled packing: copy by copy) vs grains renumbered by bin and, with random_order, renumbered at random
+    (the numbering a genuine packing of that size would have), on the first captured problems of each
+    (interleaved repeats)."""
+    states = {"generator_order": st, "bin_order": renumber_by_bin(st)}
+    if random_order:
+        states["random_order"] = renumber(st, np.random.default_rng(1).permutation(st.n))
+    pbs = {k: capture_problems(case, s, 2) for k, s in states.items()}
+    t: dict = {k: [] for k in states}
     for _ in range(repeats):
-        for x, y in zip(pa, pb_, strict=True):
-            it, t, _ = solve_variant(x, "forward", x.tol, 5000)
-            ta.append(t / (it * x.n))
-            it, t, _ = solve_variant(y, "forward", y.tol, 5000)
-            tb.append(t / (it * y.n))
-    return dict(generator_order_ns_per_update=1e9 * float(np.median(ta)),
-                bin_order_ns_per_update=1e9 * float(np.median(tb)))
+        for q in range(2):
+            for k in states:
+                x = pbs[k][q]
+                it, dt_, _ = solve_variant(x, "forward", x.tol, 5000)
+                t[k].append(dt_ / (it * x.n))
+    return {f"{k}_ns_per_update": 1e9 * float(np.median(v)) for k, v in t.items()}
 
 
 def clone(st):
@@ -389,7 +411,7 @@ def run_steps(case, st, nsteps: int, threads: int = 1, tangential=None):
         narrow = T["narrow_phase"] + T["free_velocities"] + T["warm_start"]
         recs.append(dict(cpu=cpu, wall=wall, detect=T["detect"], narrow=narrow, solve=T["solve"],
                          solve_wall=tp.wall["solve"], rest=cpu - T["detect"] - narrow - T["solve"],
-                         iters=rep.iterations,
+                         phase_other=cpu - sum(T.values()), iters=rep.iterations,
                          n_active=rep.n_active, n_contacts=rep.n_contacts, rebuilt=rep.rebuilt,
                          warm=tp.n_warm, warm_hit=tp.n_warm_hit, residual=rep.residual,
                          **{f"phase_{k}": v for k, v in T.items()}))
@@ -868,7 +890,7 @@ def main(quick: bool = False, out: str | Path = "runs/bench_speed", sizes=None, 
         peak, state_bytes = peak_memory(case, st)
         steps_per_strain = 1.0 / (RATE * DT)
         phase_ms = {f"phase_ms_{k}": 1e3 * med("serial", f"phase_{k}") for k in (*PHASES, "detect")}
-        phase_ms["phase_ms_other"] = 1e3 * med("serial", "cpu") - sum(phase_ms.values())
+        phase_ms["phase_ms_other"] = 1e3 * med("serial", "phase_other")
         row = dict(
             N=n,
             prepared=preparation_note(dim, n),
@@ -925,7 +947,7 @@ def main(quick: bool = False, out: str | Path = "runs/bench_speed", sizes=None, 
                         it, dt_, _ = solve_variant(pb, k, pb.tol, 5000)
                         t[k].append(dt_ / (it * pb.n))
             ns = {k: 1e9 * float(np.median(v)) for k, v in t.items()}
-            row.update(locality(case, st, cfg["repeats"]))
+            row.update(locality(case, st, cfg["repeats"], random_order=(dim, n) in TILED))
             row.update(cell_branch_ns_per_update=ns["cell_on"] if dim == 2 else ns["forward"],
                        plain_ns_per_update=ns["forward"] if dim == 2 else ns["cell_off"],
                        reference_sweep_ns_per_update=ns["reference"],
@@ -936,6 +958,9 @@ def main(quick: bool = False, out: str | Path = "runs/bench_speed", sizes=None, 
         if fric0 and n <= ACCELERATORS_MAX[dim]:
             variants += accelerators(n, case, st, case_f, st_f, quick, log)
         log(f"  N={n} done in {time.perf_counter() - t_size:.0f} s")
+        # a partial report after every size (no exponents, no JIT yet): a long run that fails keeps its rows
+        write_report(out, dict(machine=mach, rows=rows, variants=variants, exponents={}, python_overhead_s=nan,
+                               jit_cold_s=None, jit_cached_s=None, quick=quick, dim=dim), figure=False)
     # Python-level overhead: a tiny system, where kernels cost ~ microseconds
     overhead = python_overhead(dim=dim)
     exps = {
@@ -1030,6 +1055,7 @@ MODEL_COLS = [
     ("shuffled_ns_per_update", "shuffled order ns/update", "{:.1f}"),
     ("generator_order_ns_per_update", "grains in generator order ns/update", "{:.1f}"),
     ("bin_order_ns_per_update", "grains renumbered by bin ns/update", "{:.1f}"),
+    ("random_order_ns_per_update", "tiled packing renumbered at random ns/update", "{:.1f}"),
 ]
 #: the same columns for 3D: no d = 2 detection kernel; the scene has a cell body (sigma_yy)
 MODEL_COLS_3D = [
@@ -1044,8 +1070,9 @@ MODEL_COLS_3D = [
     ("shuffled_ns_per_update", "shuffled order ns/update", "{:.1f}"),
     ("generator_order_ns_per_update", "grains in generator order ns/update", "{:.1f}"),
     ("bin_order_ns_per_update", "grains renumbered by bin ns/update", "{:.1f}"),
+    ("random_order_ns_per_update", "tiled packing renumbered at random ns/update", "{:.1f}"),
 ]
-#: wall time per step of every timed phase (TimedPhases), ms
+#: CPU time per step of every timed phase (TimedPhases), ms
 PHASE_COLS = [("N", "N", "{:d}"), ("s_per_step", "s/step", "{:.3g}"),
               ("phase_ms_detect", "detection (rebuilds) ms", "{:.3g}"),
               ("phase_ms_narrow_phase", "narrow phase ms", "{:.3g}"),
@@ -1060,14 +1087,15 @@ PHASE_COLS = [("N", "N", "{:d}"), ("s_per_step", "s/step", "{:.3g}"),
               ("detect_frac", "detection share", "{:.3f}"), ("narrow_frac", "narrow + warm start share", "{:.3f}"),
               ("solve_frac", "solve share", "{:.3f}")]
 PAR_COLS = [
-    ("N", "N", "{:d}"), ("s_per_step", "1 thread s/step", "{:.3g}"),
-    ("s_per_step_2threads", "2 threads s/step", "{:.3g}"), ("speedup_2threads_step", "step speed-up", "{:.2f}"),
-    ("speedup_2threads_solve", "sweep speed-up (per update)", "{:.2f}"),
+    ("N", "N", "{:d}"), ("s_per_step_wall", "1 thread wall s/step", "{:.3g}"),
+    ("s_per_step_2threads", "2 threads wall s/step", "{:.3g}"),
+    ("speedup_2threads_step", "step speed-up (wall)", "{:.2f}"),
+    ("speedup_2threads_solve", "sweep speed-up (wall per update)", "{:.2f}"),
     ("iters_per_step", "iterations 1 thread", "{:.1f}"), ("iters_2threads", "iterations 2 threads", "{:.1f}"),
-    ("rebuild_us_per_particle", "rebuild 1 thread µs/particle", "{:.3f}"),
-    ("rebuild_2threads_us_per_particle", "rebuild 2 threads µs/particle", "{:.3f}"),
-    ("detect_kernel_us_per_particle", "detection kernels 1 thread µs/particle", "{:.3f}"),
-    ("detect_kernel_2threads_us_per_particle", "detection kernels 2 threads µs/particle", "{:.3f}"),
+    ("rebuild_us_per_particle", "rebuild 1 thread µs/particle (CPU)", "{:.3f}"),
+    ("rebuild_2threads_us_per_particle", "rebuild 2 threads µs/particle (wall)", "{:.3f}"),
+    ("detect_kernel_us_per_particle", "detection kernels 1 thread µs/particle (CPU)", "{:.3f}"),
+    ("detect_kernel_2threads_us_per_particle", "detection kernels 2 threads µs/particle (wall)", "{:.3f}"),
 ]
 
 
@@ -1105,11 +1133,11 @@ def accelerator_summary(variants: list[dict]) -> list[dict]:
     return out
 
 
-def write_report(out: Path, res: dict) -> None:
+def write_report(out: Path, res: dict, figure: bool = True) -> None:
     rows = res["rows"]
     with open(out / "speed.csv", "w", newline="") as f:
-        keys = list(rows[0].keys()) if rows else []
-        wr = csv.DictWriter(f, fieldnames=keys)
+        keys = list(dict.fromkeys(k for r in rows for k in r))   # rows differ (variants measured up to a size)
+        wr = csv.DictWriter(f, fieldnames=keys, restval="")
         wr.writeheader()
         for r in rows:
             wr.writerow(r)
@@ -1133,7 +1161,7 @@ def write_report(out: Path, res: dict) -> None:
              "Fitted exponents (cost ∝ N^α): " + ", ".join(f"{k} α = {v:.3f}" for k, v in res["exponents"].items()),
              "", f"Python-level cost of a step (16 grains): {1e6 * res['python_overhead_s']:.0f} µs.",
              f"JIT compile time: cold {res['jit_cold_s']} s, cached {res['jit_cached_s']} s.", "",
-             "## Phases (wall time per step, TimedPhases)", "", _table(rows, PHASE_COLS), "",
+             "## Phases (CPU time per step, TimedPhases)", "", _table(rows, PHASE_COLS), "",
              "## Model only what a scene needs", "", _table(rows, MODEL_COLS if dim == 2 else MODEL_COLS_3D), ""]
     if dim == 2:
         lines += ["## Two threads", "", _table(rows, PAR_COLS), ""]
@@ -1147,6 +1175,8 @@ def write_report(out: Path, res: dict) -> None:
                   "Target: the residual plain NLGS reaches with the default stopping rule on the same problem.",
                   "", _table(summ, cols), ""]
     (out / "speed.md").write_text("\n".join(lines), encoding="utf-8")
+    if not figure:
+        return
     try:
         plot_scaling(out, res)
     except Exception as e:  # noqa: BLE001 - a figure never fails the benchmark
@@ -1172,9 +1202,13 @@ def plot_scaling(out: Path, res: dict) -> None:
     ax.loglog(N, sweep, "o-", label=f"one NLGS sweep (α = {ex['per_iteration_vs_N']:.2f})")
     ax.loglog(N, rebuild, "s-", label=f"neighbour-list rebuild (α = {ex['per_detection_vs_N']:.2f})")
     ax.loglog(N, narrow, "^-", label=f"narrow phase, per step (α = {ex['narrow_phase_vs_N']:.2f})")
+    if all(r.get("bin_order_ns_per_update") is not None for r in rows):
+        binned = np.array([r["bin_order_ns_per_update"] * r["contacts_active"] * 1e-9 for r in rows])
+        ax.loglog(N, binned, "o--", color="C0", mfc="none",
+                  label=f"sweep, grains renumbered by bin (α = {fit_exponent(N, binned):.2f})")
     ax.loglog(N, sweep[0] * N / N[0], "k:", lw=1, label="∝ N")
     ax.set_xlabel("N (grains)")
-    ax.set_ylabel("wall time [s]")
+    ax.set_ylabel("CPU time [s]")
     ax.set_title(f"cdsim, dense {res.get('dim', 2)}D packing under shear")
     ax.legend(fontsize=7)
     fig.tight_layout()

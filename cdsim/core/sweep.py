@@ -37,6 +37,11 @@ def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
     cell_on = cell.comps.shape[0] > 0
     use_perm = perm.shape[0] > 0
     hd = cell.hdot
+    # the cell velocity in scalars, reloaded only after the cell absorbed an impulse: read from the array at
+    # every contact it cost a few percent (the compiler cannot rule out aliasing with v and w)
+    h00 = hd[0, 0]
+    h01 = hd[0, 1]
+    h11 = hd[1, 1]
     F = C.frame
     ds = C.ds
     P = C.P
@@ -52,8 +57,8 @@ def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
         ty = nx
         ddx = ds[k, 0]
         ddy = ds[k, 1]
-        dvx = v[j, 0] - v[i, 0] + hd[0, 0] * ddx + hd[0, 1] * ddy
-        dvy = v[j, 1] - v[i, 1] + hd[1, 1] * ddy
+        dvx = v[j, 0] - v[i, 0] + h00 * ddx + h01 * ddy
+        dvy = v[j, 1] - v[i, 1] + h11 * ddy
         un = dvx * nx + dvy * ny
         pn0 = P[k, 0]
         if tangential:
@@ -86,6 +91,9 @@ def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
             w[i, 2] -= C.ri[k] * dpt * inv_I[i]
         if cell_on:
             cellbody.absorb(cell, C.J, k, px, py, 0.0)
+            h00 = hd[0, 0]
+            h01 = hd[0, 1]
+            h11 = hd[1, 1]
     return dsq, dmax, sum_pn, n_pos
 
 
@@ -99,6 +107,7 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
     cell_on = cell.comps.shape[0] > 0
     use_perm = perm.shape[0] > 0
     hd = cell.hdot
+    h00, h01, h02, h11, h12, h22 = hd[0, 0], hd[0, 1], hd[0, 2], hd[1, 1], hd[1, 2], hd[2, 2]
     F = C.frame
     ds = C.ds
     P = C.P
@@ -113,9 +122,9 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
         d0 = ds[k, 0]
         d1 = ds[k, 1]
         d2 = ds[k, 2]
-        dvx = v[j, 0] - v[i, 0] + hd[0, 0] * d0 + hd[0, 1] * d1 + hd[0, 2] * d2
-        dvy = v[j, 1] - v[i, 1] + hd[1, 1] * d1 + hd[1, 2] * d2
-        dvz = v[j, 2] - v[i, 2] + hd[2, 2] * d2
+        dvx = v[j, 0] - v[i, 0] + h00 * d0 + h01 * d1 + h02 * d2
+        dvy = v[j, 1] - v[i, 1] + h11 * d1 + h12 * d2
+        dvz = v[j, 2] - v[i, 2] + h22 * d2
         un = dvx * nx + dvy * ny + dvz * nz
         pn0 = P[k, 0]
         if tangential:
@@ -179,6 +188,7 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
             w[i, 2] -= fi * cz
         if cell_on:
             cellbody.absorb(cell, C.J, k, px, py, pz)
+            h00, h01, h02, h11, h12, h22 = hd[0, 0], hd[0, 1], hd[0, 2], hd[1, 1], hd[1, 2], hd[2, 2]
     return dsq, dmax, sum_pn, n_pos
 
 
@@ -205,6 +215,28 @@ def criterion(dsq, dmax, sum_pn, n_pos, use_max):
 
 
 @pjit
+def sweep_blocks(kernel, dim, bstart, nblocks, part, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+    """One block-parallel sweep: the strip blocks of strip_blocks swept concurrently (prange), then the
+    interface contacts serially; an exact Gauss-Seidel sweep over perm. Its own parallel kernel, so that the
+    serial solve is not compiled with parallel=True (measured 0-12 % per sweep and a longer cold JIT)."""
+    for b in numba.prange(nblocks):
+        r0, r1, r2, r3 = sweep(kernel, dim, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I, cell, mu,
+                               relax, tangential)
+        part[b, 0] = r0
+        part[b, 1] = r1
+        part[b, 2] = r2
+        part[b, 3] = r3
+    dsq, dmax, sum_pn, n_pos = sweep(kernel, dim, bstart[nblocks], bstart[nblocks + 1], 1, perm, C, v, w, inv_m,
+                                     inv_I, cell, mu, relax, tangential)
+    for b in range(nblocks):  # fixed order: deterministic
+        dsq += part[b, 0]
+        dmax = max(dmax, part[b, 1])
+        sum_pn += part[b, 2]
+        n_pos += int(part[b, 3])
+    return dsq, dmax, sum_pn, n_pos
+
+
+@jit
 def solve(n, kernel, dim, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu, relax, tangential,
           tol, min_it, max_it, use_max):
     """Nonlinear Gauss-Seidel to convergence: mutates C.P, v, w, cell.hdot, cell.hdot_raw.
@@ -223,20 +255,8 @@ def solve(n, kernel, dim, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m
         return 0, True, 0.0
     while it < max_it:
         if nblocks > 1:
-            for b in numba.prange(nblocks):
-                r0, r1, r2, r3 = sweep(kernel, dim, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I, cell, mu,
-                                       relax, tangential)
-                part[b, 0] = r0
-                part[b, 1] = r1
-                part[b, 2] = r2
-                part[b, 3] = r3
-            dsq, dmax, sum_pn, n_pos = sweep(kernel, dim, bstart[nblocks], bstart[nblocks + 1], 1, perm, C, v, w, inv_m,
-                                             inv_I, cell, mu, relax, tangential)
-            for b in range(nblocks):  # fixed order: deterministic
-                dsq += part[b, 0]
-                dmax = max(dmax, part[b, 1])
-                sum_pn += part[b, 2]
-                n_pos += int(part[b, 3])
+            dsq, dmax, sum_pn, n_pos = sweep_blocks(kernel, dim, bstart, nblocks, part, perm, C, v, w, inv_m, inv_I,
+                                                    cell, mu, relax, tangential)
         elif symmetric and it % 2 == 1:
             dsq, dmax, sum_pn, n_pos = sweep(kernel, dim, n - 1, -1, -1, perm, C, v, w, inv_m, inv_I, cell, mu, relax,
                                              tangential)
