@@ -123,3 +123,34 @@ def solve_hand(C: Contacts, v, w, inv_m, inv_I, mu, tol=1e-14, max_it=100, use_m
     n = C.i.shape[0]
     return phases.solve(n, C, v, w, np.asarray(inv_m, float), np.asarray(inv_I, float), empty_cell(v.shape[1]), mu,
                         tol, 1, max_it, use_max, kernel=kernel)
+
+
+def assert_energy_closes(log, case, s0, rel=2e-3):
+    """Over every stage of a run's log: work of the imposed stresses and strain rates = change of kinetic
+    energy (grains and cell) + frictional + inelastic dissipation + the numerical damping of the implicit cell
+    update, within rel of the energy turnover (O(dt^2) terms of the explicit kinetic moment and of the SLLOD
+    frame term remain: cdsim/control.py). s0: the starting state (its kinetic energies and cell rates)."""
+    from cdsim.config import COMPONENTS, component_index
+
+    comps = COMPONENTS[case.dim]
+    m_h = s0.cell_mass
+    for stage, g in log.groupby("stage_index"):
+        end = g.iloc[-1]
+        work = end["work_stress"] + end["work_strain"]
+        diss = end["dissipation_friction"] + end["dissipation_inelastic"] + end["dissipation_cell"]
+        stress_comps = [c for c, v in case.stages[stage].control.items() if hasattr(v, "stress")]
+        # kinetic energies at the stage start: grains (translation + rotation) and the cell's
+        # stress-controlled components, from the starting state or the last row of the previous stage
+        if stage == 0:
+            ke0 = 0.5 * float((s0.mass * (s0.v ** 2).sum(1)).sum() + (s0.inertia * (s0.w ** 2).sum(1)).sum())
+            hd = {c: s0.hdot[component_index(c)] for c in comps}
+        else:
+            prev = log[log["stage_index"] == stage - 1].iloc[-1]
+            ke0 = prev["kinetic_energy"]
+            hd = {c: prev[f"strain_rate_{c}"] * prev[f"h_{c[1]}{c[1]}"] for c in comps}
+        kc0 = 0.5 * m_h * sum(hd[c] ** 2 for c in stress_comps)
+        dke = end["kinetic_energy"] + end["cell_kinetic_energy"] - ke0 - kc0
+        assert abs(work) > 0
+        assert diss >= 0
+        err = abs(work - (dke + diss))
+        assert err <= rel * (abs(work) + diss), (stage, work, dke, diss, err)

@@ -4,7 +4,7 @@
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import case_dict, from_packed
+from helpers import assert_energy_closes, case_dict, from_packed
 
 from cdsim.config import CaseError, case_from_dict
 from cdsim.io.checkpoint import load_state
@@ -98,30 +98,7 @@ def test_energy_bookkeeping(packed_state, tmp_path, which):
     res = run_case(case, tmp_path / "run")
     assert res.exit_code == 0, res.message
     log = pd.read_csv(tmp_path / "run" / "log.csv")
-    s0 = packed_state[1]
-    m_h = s0.cell_mass
-    for stage, g in log.groupby("stage_index"):
-        end = g.iloc[-1]
-        work = end["work_stress"] + end["work_strain"]
-        diss = end["dissipation_friction"] + end["dissipation_inelastic"] + end["dissipation_cell"]
-        stress_comps = [c for c, v in case.stages[stage].control.items() if hasattr(v, "stress")]
-        # kinetic energies at the stage start: grains (translation + rotation) and the cell's
-        # stress-controlled components, from the packed state or the last row of the previous stage
-        if stage == 0:
-            ke0 = 0.5 * float((s0.mass * (s0.v ** 2).sum(1)).sum() + (s0.inertia * (s0.w ** 2).sum(1)).sum())
-            hd = {"xx": s0.hdot[0, 0], "yy": s0.hdot[1, 1], "xy": s0.hdot[0, 1]}
-        else:
-            prev = log[log["stage_index"] == stage - 1].iloc[-1]
-            ke0 = prev["kinetic_energy"]
-            hd = {"xx": prev["strain_rate_xx"] * prev["h_xx"], "yy": prev["strain_rate_yy"] * prev["h_yy"],
-                  "xy": prev["strain_rate_xy"] * prev["h_yy"]}
-        kc0 = 0.5 * m_h * sum(hd[c] ** 2 for c in stress_comps)
-        dke = end["kinetic_energy"] + end["cell_kinetic_energy"] - ke0 - kc0
-        assert abs(work) > 0
-        assert diss >= 0
-        err = abs(work - (dke + diss))
-        # O(dt^2) terms of the explicit kinetic moment and of the SLLOD frame term remain (module doc)
-        assert err <= 2e-3 * (abs(work) + diss), (stage, work, dke, diss, err)
+    assert_energy_closes(log, case, packed_state[1])
 
 
 @pytest.mark.parametrize("control,where,words", [

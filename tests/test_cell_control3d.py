@@ -3,7 +3,7 @@ balance of stress- and strain-controlled stages (seed §3.2, §4)."""
 
 import pandas as pd
 import pytest
-from helpers import case_dict, from_packed
+from helpers import assert_energy_closes, case_dict, from_packed
 
 from cdsim.config import COMPONENTS, case_from_dict
 from cdsim.run import run_case
@@ -78,24 +78,4 @@ def test_energy_bookkeeping_3d(packed3d, which):
     res = run_case(case, out)
     assert res.exit_code == 0, res.message
     log = pd.read_csv(out / "log.csv")
-    s0 = packed3d[1]
-    m_h = s0.cell_mass
-    for stage, g in log.groupby("stage_index"):
-        end = g.iloc[-1]
-        work = end["work_stress"] + end["work_strain"]
-        diss = end["dissipation_friction"] + end["dissipation_inelastic"] + end["dissipation_cell"]
-        stress_comps = [c for c, v in case.stages[stage].control.items() if hasattr(v, "stress")]
-        if stage == 0:
-            ke0 = 0.5 * float((s0.mass * (s0.v ** 2).sum(1)).sum() + (s0.inertia * (s0.w ** 2).sum(1)).sum())
-            hd = {c: s0.hdot["xyz".index(c[0]), "xyz".index(c[1])] for c in COMPONENTS[3]}
-        else:
-            prev = log[log["stage_index"] == stage - 1].iloc[-1]
-            ke0 = prev["kinetic_energy"]
-            hd = {c: prev[f"strain_rate_{c}"] * prev[f"h_{c[1]}{c[1]}"] for c in COMPONENTS[3]}
-        kc0 = 0.5 * m_h * sum(hd[c] ** 2 for c in stress_comps)
-        dke = end["kinetic_energy"] + end["cell_kinetic_energy"] - ke0 - kc0
-        assert abs(work) > 0
-        assert diss >= 0
-        err = abs(work - (dke + diss))
-        # the same bound as in 2D (tests/test_cell_control.py): O(dt^2) terms of the explicit kinetic moment
-        assert err <= 2e-3 * (abs(work) + diss), (stage, work, dke, diss, err)
+    assert_energy_closes(log, case, packed3d[1])
