@@ -28,7 +28,7 @@ from cdsim.config import Case
 from cdsim.control import CellControl
 from cdsim.core.cellbody import clip_cell_rate
 from cdsim.core.sweep import strip_blocks
-from cdsim.detect import Detector, min_width_required, unlisted_gap_bound
+from cdsim.detect import Detector, unlisted_gap_bound
 from cdsim.state import Contacts, Energy, SimState, grain_volume
 
 #: floor of the automatic alert distance, as a fraction of the mean radius
@@ -158,12 +158,13 @@ class Stepper:
             vrel = 2.0 * vmax + np.linalg.norm(L0) * 2.0 * rmax
             alert = max(self.alert_floor, ALERT_SPEED_FACTOR * dt * vrel)
         margin = max(self.margin, 2.0 * alert)
-        # the cell must stay 2 largest diameters + margin wide (detect.min_width_required): when a fast collapse
-        # makes the speed-driven margin larger than the cell allows, use the room there is (more rebuilds)
+        # the cell must stay 2 largest diameters (4 rmax) + margin wide (detect.min_width_required): when a fast
+        # collapse makes the speed-driven margin larger than the cell allows, use the room there is (more rebuilds)
         # rather than stopping, as long as it still covers the alert distance (docs/hard-cases.md, finding 9)
-        room = 1.0 / float(np.sqrt((hinv * hinv).sum(axis=1)).max()) - min_width_required(st.radius, 0.0)
-        if margin > 0.999 * room > alert:
-            margin = 0.999 * room  # (0.999: the width test of the rebuild must pass despite round-off)
+        if margin > self.margin:  # only a speed-driven margin can outgrow the cell; rmax from above
+            room = 1.0 / float(np.sqrt((hinv * hinv).sum(axis=1)).max()) - 4.0 * rmax
+            if margin > 0.999 * room > alert:
+                margin = 0.999 * room  # (0.999: the width test of the rebuild must pass despite round-off)
         rebuilt = False
         if pairs.n == 0 and pairs.margin == 0.0 or unlisted_gap_bound(st) < alert or margin > pairs.margin * 1.5:
             self.detector.rebuild(st, margin)

@@ -6,11 +6,19 @@ import copy
 
 import numpy as np
 
-from cdsim.config import case_from_dict
+from cdsim.config import Bidisperse, Lognormal, Mono, Uniform, case_from_dict
 from cdsim.control import CellControl
 from cdsim.initial import state_from_arrays
 from cdsim.state import CellBody, Contacts
 from cdsim.step import Stepper
+
+#: the radius distributions of the case format, as the generator tests use them (2D and 3D)
+MODELS = {
+    "mono": Mono(distribution="mono", value=1.0),
+    "uniform": Uniform(distribution="uniform", min=0.8, max=1.2),
+    "bidisperse": Bidisperse(distribution="bidisperse", small=1.0, large=1.4, large_fraction=0.4),
+    "lognormal": Lognormal(distribution="lognormal", median=1.0, sigma=0.25, min=0.6, max=1.8),
+}
 
 STRAIN0 = {"xx": {"strain_rate": 0.0}, "yy": {"strain_rate": 0.0}, "xy": {"strain_rate": 0.0}}
 

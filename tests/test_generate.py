@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import MODELS
 
 from cdsim.config import Bidisperse, Lognormal, Mono, Uniform
 from cdsim.generate import (
@@ -25,13 +26,6 @@ from cdsim.generate import (
     min_perpendicular_width,
     sample_radii,
 )
-
-MODELS = {
-    "mono": Mono(distribution="mono", value=1.0),
-    "uniform": Uniform(distribution="uniform", min=0.8, max=1.2),
-    "bidisperse": Bidisperse(distribution="bidisperse", small=1.0, large=1.4, large_fraction=0.4),
-    "lognormal": Lognormal(distribution="lognormal", median=1.0, sigma=0.25, min=0.6, max=1.8),
-}
 
 
 def smallest_clearance(radii, h, s, reach=2):

@@ -14,8 +14,9 @@ import time
 
 import numpy as np
 import pytest
+from helpers import MODELS
 
-from cdsim.config import MAX_GENERATED_PACKING_FRACTION, Bidisperse, Lognormal, Mono, Uniform
+from cdsim.config import MAX_GENERATED_PACKING_FRACTION
 from cdsim.generate import (
     GenerationError,
     generate_positions,
@@ -25,12 +26,6 @@ from cdsim.generate import (
     sample_radii,
 )
 
-MODELS = {
-    "mono": Mono(distribution="mono", value=1.0),
-    "uniform": Uniform(distribution="uniform", min=0.8, max=1.2),
-    "bidisperse": Bidisperse(distribution="bidisperse", small=1.0, large=1.4, large_fraction=0.4),
-    "lognormal": Lognormal(distribution="lognormal", median=1.0, sigma=0.25, min=0.6, max=1.8),
-}
 UNIFORM = MODELS["uniform"]
 #: a strongly tilted upper-triangular cell shape (columns = basis vectors), every tilt nonzero
 TILT = np.array([[1.0, 0.45, -0.35], [0.0, 0.9, 0.4], [0.0, 0.0, 1.1]])
