@@ -231,13 +231,29 @@ def run_yade(exe: str, gas: dict, a, out: Path) -> dict:
         except subprocess.TimeoutExpired:
             rc = "timeout"
     print(f"[yade N={gas['n']}] done in {time.time() - t0:.0f} s (exit {rc})", flush=True)
+    return read_yade(prefix, a, rc, log)
+
+
+def yade_from(folder: Path, gas: dict, a) -> dict:
+    """YADE results written by an earlier run of this script in folder, for the same gas (byte-identical file)."""
+    n = gas["n"]
+    old = folder / Path(gas["path"]).name
+    if not old.exists() or old.read_bytes() != Path(gas["path"]).read_bytes():
+        msg = f"--yade-from {folder}: no gas file {old.name} identical to this run's"
+        return {i: {"status": "failed", "message": msg} for i in a.inertial}
+    print(f"[yade N={n}] results read from {folder} (not run)", flush=True)
+    return read_yade(folder / f"yade_N{n}", a, "not run", folder / f"yade_N{n}.log")
+
+
+def read_yade(prefix: Path, a, rc, log: Path) -> dict:
+    """The results of one yade process (prefix_compression.json, prefix_I<I>.json): {I: result}."""
     res = {}
     comp_path = Path(f"{prefix}_compression.json")
     comp = json.loads(comp_path.read_text())["compression"] if comp_path.exists() else None
     for inertial in a.inertial:
         p = Path(f"{prefix}_I{inertial:g}.json")
         if not p.exists():
-            tail = "\n".join(log.read_text().splitlines()[-8:])
+            tail = "\n".join(log.read_text().splitlines()[-8:]) if log.exists() else f"(no {log})"
             res[inertial] = {"status": "failed", "message": f"yade exit {rc}, no {p.name}; log tail:\n{tail}"}
             continue
         d = json.loads(p.read_text())
@@ -251,10 +267,36 @@ def run_yade(exe: str, gas: dict, a, out: Path) -> dict:
         res[inertial] = {"status": "completed", "stats": st, "gamma_end": g1, "steps": s["steps"], "dt": s["dt"],
                          "wall_per_unit_strain_s": s["wall_per_unit_strain_no_sampling_s"],
                          "wall_per_unit_strain_with_sampling_s": s["wall_per_unit_strain_s"],
+                         "cpu_per_unit_strain_s": s.get("cpu_per_unit_strain_no_sampling_s")
+                         or monitored_cpu_per_unit_strain(prefix.parent, inertial, s),
                          "python_control_s": s["python_control_s"], "python_sampling_s": s["python_sampling_s"],
                          "us_per_step_particle": s["us_per_step_particle"], "kn_over_p_d": s["kn_over_p_d"],
                          "gdot": s["gdot"], "compression": comp, "file": str(p)}
     return res
+
+
+def monitored_cpu_per_unit_strain(folder: Path, inertial: float, s: dict) -> float | None:
+    """CPU s per unit strain of a YADE shear stage from folder/cpu_monitor.tsv, for results written before
+    yade_shear3d.py recorded its own CPU time: a monitor that read the yade process's utime + stime from
+    /proc every 30 s beside the last line of its log (docs/yade-3d.md). The stage runs from the first sample
+    whose log line shows the shear at gamma = 0.000 (or later) to the last sample before the stage's summary
+    line; its CPU time is extrapolated over the unsampled ends at the stage's mean CPU rate (an error of
+    about 30 s of CPU over hours), minus the Python sampling time."""
+    path = folder / "cpu_monitor.tsv"
+    if not path.exists():
+        return None
+    tag = f"I={inertial:g} shear gamma="
+    rows = []
+    for line in path.read_text().splitlines()[1:]:
+        parts = line.split("\t")
+        if len(parts) == 3 and tag in parts[2]:
+            g = float(parts[2].split(tag)[1].split()[0])
+            rows.append((float(parts[0]), float(parts[1]), g))
+    if len(rows) < 2 or rows[-1][2] <= rows[0][2]:
+        return None
+    (_, c0, g0), (_, c1, g1) = rows[0], rows[-1]
+    per_strain = (c1 - c0) / (g1 - g0)       # CPU s per unit strain inside the sampled part of the stage
+    return per_strain - s["python_sampling_s"] / s["gamma_end"]
 
 
 # ------------------------------------------------------------------------------------------- cdsim side
@@ -304,9 +346,12 @@ def write_cases(gas: dict, a, out: Path) -> tuple[Path, dict]:
     return cpath, shear
 
 
-def cdsim_run(case: Path, run_dir: Path, nice: int, timeout: float | None) -> tuple[int | str, str]:
-    cmd = nice_prefix(nice) + [sys.executable, "-m", "cdsim", "run", str(case), "-o", str(run_dir), "--overwrite",
-                               "--quiet"]
+def cdsim_run(case: Path, run_dir: Path, nice: int, timeout: float | None,
+              reuse: bool = False) -> tuple[int | str, str]:
+    """`cdsim run CASE -o DIR`: --overwrite, or with reuse --resume (a finished run of the same case is kept as
+    it is, an unfinished one continued, a different case refused)."""
+    cmd = nice_prefix(nice) + [sys.executable, "-m", "cdsim", "run", str(case), "-o", str(run_dir),
+                               "--resume" if reuse else "--overwrite", "--quiet"]
     print(f"[cdsim] {' '.join(cmd)}", flush=True)
     try:
         r = subprocess.run(cmd, env=dict(os.environ, **ONE_CORE), capture_output=True, text=True, cwd=ROOT,
@@ -321,8 +366,8 @@ def same_gas(run_dir: Path, gas: dict) -> dict:
     from cdsim.io.snapshots import read_snapshots
 
     f0 = read_snapshots(run_dir)[0]
-    order = np.argsort(f0["ids"])
-    x, r = f0["positions"][order], f0["radius"][order]
+    order = np.argsort(f0["id"])
+    x, r = f0["position"][order], f0["radius"][order]
     h = np.array(gas["h"])
     dx = x - gas["x"]
     ds = dx @ np.linalg.inv(h).T
@@ -344,8 +389,8 @@ def z_no_rattlers(run_dir: Path, log) -> tuple[np.ndarray, np.ndarray]:
         fn = np.asarray(fr["normal_force"], float)
         pi, pj = np.asarray(fr["particle_i"]), np.asarray(fr["particle_j"])
         keep = (fn > 0) & (pi >= 0)
-        n = len(fr["ids"])
-        c = coordination(n, ids_to_index(fr["ids"], pi[keep]), ids_to_index(fr["ids"], pj[keep]))
+        n = len(fr["id"])
+        c = coordination(n, ids_to_index(fr["id"], pi[keep]), ids_to_index(fr["id"], pj[keep]))
         g.append(float(np.interp(fr["step"], np.r_[0.0, steps], np.r_[0.0, gam])))
         z.append(c["z_no_rattlers"])
     return np.array(g), np.array(z)
@@ -358,7 +403,7 @@ def run_cdsim(gas: dict, a, out: Path) -> dict:
     cpath, shear = write_cases(gas, a, out)
     cdir = out / f"cdsim_N{n}_compress"
     t0 = time.time()
-    rc, msg = cdsim_run(cpath, cdir, a.nice, a.timeout or None)
+    rc, msg = cdsim_run(cpath, cdir, a.nice, a.timeout or None, a.reuse_cdsim)
     if rc not in (0, 3):
         why = ("cdsim does not run dimension = 3 yet" if rc == 2 and "dimension" in msg
                else f"cdsim run failed (exit {rc})")
@@ -382,7 +427,7 @@ def run_cdsim(gas: dict, a, out: Path) -> dict:
     res = {}
     for inertial, (case, gdot) in shear.items():
         rdir = out / f"cdsim_N{n}_I{inertial:g}"
-        rc, msg = cdsim_run(case, rdir, a.nice, a.timeout or None)
+        rc, msg = cdsim_run(case, rdir, a.nice, a.timeout or None, a.reuse_cdsim)
         if rc != 0 or not (rdir / "log.csv").exists():
             last = msg.splitlines()[-1] if msg else ""
             res[inertial] = {"status": "failed", "message": f"cdsim run exit {rc}: {last}"}
@@ -405,8 +450,10 @@ def run_cdsim(gas: dict, a, out: Path) -> dict:
                           w.packing_fraction, w.coordination, znr_on_w, g0, g1)
         st["Z_nr"] = describe(znr[(zg >= g0 - 1e-12) & (zg <= g1 + 1e-9)])
         sim_s = float(summ["timings"]["simulation_s"])
+        cpu_s = summ["timings"].get("simulation_cpu_s")
         res[inertial] = {"status": "completed", "stats": st, "gamma_end": g1, "steps": int(summ["stages"][0]["steps"]),
                          "dt": a.cdsim_dt, "wall_per_unit_strain_s": sim_s / g1, "jit_s": summ["timings"]["jit_s"],
+                         "cpu_per_unit_strain_s": None if cpu_s is None else float(cpu_s) / g1,
                          "iterations_mean": float(log.iterations.mean()),
                          "unconverged_steps": int(log.unconverged_steps.sum()) if "unconverged_steps" in log else None,
                          "gdot": gdot, "compression": comp, "run_dir": str(rdir)}
@@ -436,8 +483,8 @@ def checks_for(r: dict, gamma: float) -> dict:
 
 
 def table(rows: list[dict], a) -> str:
-    head = ("| N | I | code | mu* | phi | Z | Z no rattlers | sigma_yy/P0 | s per unit strain | steps per unit "
-            "strain | time ratio YADE/cdsim |")
+    head = ("| N | I | code | mu* | phi | Z | Z no rattlers | sigma_yy/P0 | wall s per unit strain | CPU s per unit "
+            "strain | steps per unit strain | time ratio YADE/cdsim, wall | CPU |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for row in rows:
         for code in ("cdsim", "yade"):
@@ -445,15 +492,17 @@ def table(rows: list[dict], a) -> str:
             if r.get("status") != "completed":
                 first = r["message"].splitlines()[0] if r.get("message") else ""
                 lines.append(f"| {row['N']} | {row['I']:g} | {code} | {r.get('status', '–')}: {first} "
-                             "|  |  |  |  |  |  |  |")
+                             "|  |  |  |  |  |  |  |  |  |")
                 continue
             st = r["stats"]
-            ratio = row.get("time_ratio")
+            ratio, cpu_ratio, cpu = row.get("time_ratio"), row.get("cpu_ratio"), r.get("cpu_per_unit_strain_s")
             lines.append(
                 f"| {row['N']} | {row['I']:g} | {code} | {fmt(st['mu_star'], 4)} | {fmt(st['phi'], 4)} | "
                 f"{fmt(st['Z'], 3)} | {fmt(st['Z_nr'], 3)} | {fmt(st['syy_over_P0'], 4)} | "
-                f"{r['wall_per_unit_strain_s']:.1f} | {r['steps'] / r['gamma_end']:.0f} | "
-                f"{'' if ratio is None or code == 'cdsim' else f'{ratio:.2f}'} |")
+                f"{r['wall_per_unit_strain_s']:.1f} | {'–' if cpu is None else f'{cpu:.1f}'} | "
+                f"{r['steps'] / r['gamma_end']:.0f} | "
+                f"{'' if ratio is None or code == 'cdsim' else f'{ratio:.2f}'} | "
+                f"{'' if cpu_ratio is None or code == 'cdsim' else f'{cpu_ratio:.2f}'} |")
     foot = (f"\nmean ± std (block-averaged standard error of the mean) over gamma in [{a.avg_from * a.gamma:g}, "
             f"{a.gamma:g}], samples every {DG} strain (cdsim Z without rattlers: snapshots every {SNAP_DG}). "
             "mu* = tau/sigma_yy per sample, tau = -sigma_xy with compression-positive stress. Z = 2 Nc/N over the "
@@ -461,7 +510,9 @@ def table(rows: list[dict], a) -> str:
             + ("sigma_xx = sigma_zz = P0 held by stress control" if a.lateral == "stress" else "h_xx, h_zz fixed")
             + f". One core each. YADE: FrictViscoMat, kn/(P0 <d>) = {a.kappa:g}, e_n = {a.en}, "
             f"dt = {a.dt_factor} PWaveTimeStep; time without the Python sampling. cdsim: dt = {a.cdsim_dt:g} s, "
-            f"tolerance {a.cdsim_tol:g}; time = timings.simulation_s.")
+            f"tolerance {a.cdsim_tol:g}; time = timings.simulation_s (CPU: timings.simulation_cpu_s). CPU time is "
+            "the process's own (YADE: time.process_time() of the shear stage, or the /proc monitor of "
+            "cpu_monitor.tsv for earlier results); on a shared machine wall time also counts what other jobs take.")
     return "\n".join(lines) + "\n" + foot + "\n"
 
 
@@ -478,7 +529,9 @@ def csv_rows(rows: list[dict]) -> list[dict]:
                 d.update(gamma_end=r["gamma_end"], steps=r["steps"], dt=r["dt"], gdot=r["gdot"],
                          wall_per_unit_strain_s=r["wall_per_unit_strain_s"],
                          wall_per_unit_strain_with_sampling_s=r.get("wall_per_unit_strain_with_sampling_s"),
-                         time_ratio_yade_over_cdsim=row.get("time_ratio"))
+                         cpu_per_unit_strain_s=r.get("cpu_per_unit_strain_s"),
+                         time_ratio_yade_over_cdsim=row.get("time_ratio"),
+                         cpu_ratio_yade_over_cdsim=row.get("cpu_ratio"))
             out.append(d)
     return out
 
@@ -509,6 +562,11 @@ def parse(argv):
     ap.add_argument("--quick", action="store_true", help="smoke test: N = 200, gamma = 0.3")
     ap.add_argument("--skip-cdsim", action="store_true")
     ap.add_argument("--skip-yade", action="store_true")
+    ap.add_argument("--reuse-cdsim", action="store_true",
+                    help="keep cdsim runs already finished in --out for the same case (cdsim run --resume)")
+    ap.add_argument("--yade-from", type=Path, default=None,
+                    help="read the YADE results of an earlier run of this script from this folder instead of running "
+                         "YADE (its gas file must be byte-identical to this run's)")
     ap.add_argument("--no-install", action="store_true", help="do not apt-get install yade when it is missing")
     ap.add_argument("--no-probe", action="store_true", help="skip the two-sphere image-velocity probe")
     ap.add_argument("--seed", type=int, default=1)
@@ -541,7 +599,7 @@ def main(argv=None) -> int:
                         "seed": a.seed, "kappa_yade": a.kappa}}
     meta["cdsim"] = cdsim_version()
     exe = None
-    if not a.skip_yade:
+    if not a.skip_yade and a.yade_from is None:
         try:
             exe, t_inst = ensure_yade(not a.no_install)
         except NoYade as e:
@@ -569,8 +627,11 @@ def main(argv=None) -> int:
         gas = make_gas(n, a.seed, a.phi0, out / f"gas_N{n}_seed{a.seed}.txt")
         print(f"gas N={n}: {gas['path']} (<d> = {gas['d_mean'] * 1e3:.4f} mm, phi0 = {a.phi0})", flush=True)
         skipped = {"status": "skipped", "message": "not run"}
-        ys = run_yade(exe, gas, a, out) if exe else {i: dict(skipped, message="--skip-yade" if a.skip_yade else
-                                                             "YADE unavailable or probe failed") for i in a.inertial}
+        if a.yade_from is not None:
+            ys = yade_from(a.yade_from.resolve(), gas, a)
+        else:
+            why = "--skip-yade" if a.skip_yade else "YADE unavailable or probe failed"
+            ys = run_yade(exe, gas, a, out) if exe else {i: dict(skipped, message=why) for i in a.inertial}
         cs = run_cdsim(gas, a, out) if not a.skip_cdsim else {i: dict(skipped, message="--skip-cdsim")
                                                               for i in a.inertial}
         for inertial in a.inertial:
@@ -584,6 +645,8 @@ def main(argv=None) -> int:
                     ok = False
             if ys[inertial].get("status") == "completed" and cs[inertial].get("status") == "completed":
                 row["time_ratio"] = ys[inertial]["wall_per_unit_strain_s"] / cs[inertial]["wall_per_unit_strain_s"]
+                cy, cc = ys[inertial].get("cpu_per_unit_strain_s"), cs[inertial].get("cpu_per_unit_strain_s")
+                row["cpu_ratio"] = cy / cc if cy and cc else None
             rows.append(row)
     md = table(rows, a)
     print("\n" + md)

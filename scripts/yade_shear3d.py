@@ -466,15 +466,18 @@ def shear(sm, I, comp):
     every = max(10, int(0.1 * dg / (gdot * O.dt)))    # look 10 times per sample interval
     O.engines = O.engines + [PyRunner(command='sample()', iterPeriod=every, label='sampler')]
     stage['t0'] = time.time()
+    c0 = time.process_time()      # CPU time of this process: robust to other jobs on the machine
     O.run()
     O.wait()
     t_shear = time.time() - stage['t0']
+    c_shear = time.process_time() - c0
     steps = O.iter - stage['it0']
     g_end = gamma_now()
     summ = dict(code='yade', N=sm.n, inertial=I, gdot=gdot, lateral=lateral, gamma_end=g_end, steps=steps,
                 wall_shear_s=t_shear, wall_per_unit_strain_s=t_shear / g_end,
                 python_control_s=ctl['cpu'], python_sampling_s=stage['cpu'],
                 wall_per_unit_strain_no_sampling_s=(t_shear - stage['cpu']) / g_end,
+                cpu_shear_s=c_shear, cpu_per_unit_strain_no_sampling_s=(c_shear - stage['cpu']) / g_end,
                 us_per_step_particle=1e6 * t_shear / max(1, steps) / sm.n, dt=O.dt, dt_pwave=sm.dt_pwave,
                 kn_over_p_d=sm.kn_level(), young=sm.young, betan=BETAN, en=EN, ks_kn=KS_KN, mu=MU, kappa=KAPPA,
                 P0=P0, rho=RHO, d_mean=sm.d_mean, t_i=sm.t_i, compression=comp,
