@@ -142,9 +142,9 @@ def _last_frame(run_dir: Path) -> dict:
 def _frame_coordination(frame: dict, min_contacts: int) -> dict:
     from cdsim.post.analyze import coordination, ids_to_index
 
-    n = len(frame["ids"])
-    i = ids_to_index(frame["ids"], frame["particle_i"])
-    j = ids_to_index(frame["ids"], frame["particle_j"])
+    n = len(frame["id"])
+    i = ids_to_index(frame["id"], frame["particle_i"])
+    j = ids_to_index(frame["id"], frame["particle_j"])
     return coordination(n, i, j, min_contacts=min_contacts)
 
 
@@ -532,7 +532,7 @@ def crystal_order(frame: dict, cutoff: float = 1.4, threshold: float = 0.7, min_
 
     h = np.asarray(frame["h"], float)
     r = np.asarray(frame["radius"], float)
-    s = np.linalg.solve(h, np.asarray(frame["positions"], float).T).T
+    s = np.linalg.solve(h, np.asarray(frame["position"], float).T).T
     s -= np.floor(s)
     n = len(r)
     ds = s[None, :, :] - s[:, None, :]

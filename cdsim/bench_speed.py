@@ -115,10 +115,12 @@ def prepare(n: int, friction: float, seed: int, folder: Path, n_compress: int, n
     from cdsim.config import case_from_dict
     from cdsim.initial import initial_state
     from cdsim.io.checkpoint import load_state, save_state
+    from cdsim.renumber import SPATIAL_ORDER_MIN, spatially_ordered
 
     folder.mkdir(parents=True, exist_ok=True)
     tag = "" if dim == 2 else f"{dim}d_"
-    path = folder / f"packing_{tag}N{n}_mu{friction:g}_s{seed}_c{n_compress}_s{n_shear}.h5"
+    order = "_bin" if n >= SPATIAL_ORDER_MIN else ""   # renumbered as a run renumbers it (cdsim.renumber)
+    path = folder / f"packing_{tag}N{n}_mu{friction:g}_s{seed}_c{n_compress}_s{n_shear}{order}.h5"
     case = case_from_dict(case_dict(n, friction, seed, [iso_stage(dim), shear_stage(dim)], dim=dim))
     if path.exists():
         st, _ = load_state(path)
@@ -126,7 +128,8 @@ def prepare(n: int, friction: float, seed: int, folder: Path, n_compress: int, n
     if (dim, n) in TILED:
         base, reps, n_more = TILED[(dim, n)]
         _, st0 = prepare(base, friction, seed, folder, *_settings(False, base, dim)["prep"], log=log, dim=dim)
-        st = tile(st0, *reps)
+        # the numbering a run of this size starts with (cdsim.renumber: bin order from 16384 grains)
+        st = spatially_ordered(tile(st0, *reps))
         stp = make_stepper(case, st, 1)
         t0 = time.perf_counter()
         for _ in range(n_more):
@@ -147,7 +150,7 @@ def prepare(n: int, friction: float, seed: int, folder: Path, n_compress: int, n
         # the compressed packing is cached too (the same state as without the cache: checkpoints are exact)
         _, st = prepare(n, friction, seed, folder, n_compress, 0, log=log, dim=dim)
     else:
-        st = initial_state(case)
+        st = spatially_ordered(initial_state(case))
         log(f"  prepare N={n} mu={friction:g}: gas at phi {GAS_PHI[dim]} in {time.perf_counter() - t0:.1f} s")
         stp = make_stepper(case, st, 0)
         for k in range(n_compress):
@@ -175,6 +178,7 @@ def tile(st, *reps: int):
     whole cell) differs from copy to copy, so they part at round-off level and the solver sees the whole
     system."""
     from cdsim.control import auto_cell_mass
+    from cdsim.renumber import swapped_warm_start
     from cdsim.state import PairList, SimState
 
     d = st.dim
@@ -199,7 +203,7 @@ def tile(st, *reps: int):
         gi = c * n + pi
         gj = cj * n + pj
         gs = a2 // R
-        swap = gi > gj   # keep pi < pj: the same pair seen from j (its warm start: _swapped_warm_start)
+        swap = gi > gj   # keep pi < pj: the same pair seen from j (its warm start: swapped_warm_start)
         gi2 = np.where(swap, gj, gi)
         gj2 = np.where(swap, gi, gj)
         gs[swap] *= -1
@@ -214,7 +218,7 @@ def tile(st, *reps: int):
     pairs.shift[:M] = np.concatenate(new_s)
     pairs.P[:M] = rep(p.P[:m])
     pairs.tangent[:M] = rep(p.tangent[:m])
-    _swapped_warm_start(pairs, np.concatenate(swaps))
+    swapped_warm_start(pairs, np.concatenate(swaps))
     pairs.n = M
     pairs.margin = p.margin
     h = st.h @ D
@@ -226,52 +230,13 @@ def tile(st, *reps: int):
     return out
 
 
-def renumber(st, order):
-    """A copy of st with grain order[k] renumbered k, pairs and warm-start impulses carried over."""
-    out = clone(st)
-    inv = np.empty(st.n, np.int64)
-    inv[order] = np.arange(st.n)
-    for k in ("s", "v", "w", "radius", "mass", "inertia", "ids", "image", "disp"):
-        setattr(out, k, np.ascontiguousarray(getattr(st, k)[order]))
-    p = out.pairs
-    m = p.n
-    a, b = inv[p.pi[:m]], inv[p.pj[:m]]
-    swap = a > b
-    p.pi[:m] = np.where(swap, b, a)
-    p.pj[:m] = np.where(swap, a, b)
-    p.shift[:m][swap] *= -1
-    _swapped_warm_start(p, swap)
-    return out
-
-
-def _swapped_warm_start(pairs, swap) -> None:
-    """The warm start of pairs seen from the other grain (rows ``swap`` of the first len(swap)): the normal and the
-    world impulse flip; 2D: t = z x n flips too, so (P_n, P_t) is unchanged; 3D: t1 is kept (it spans the same
-    tangent plane), t2 = n x t1 flips, so P_t1 changes sign and P_t2 does not."""
-    if pairs.P.shape[1] == 3:
-        m = swap.shape[0]
-        pairs.P[:m, 1][swap] *= -1.0
-
-
-def renumber_by_bin(st):
-    """A copy of st with the grains renumbered in cell-list bin order (neighbours close in memory), pairs
-    and impulses carried over. The run's own numbering is the generator's (random in space)."""
-    from cdsim.cell import perpendicular_widths
-    from cdsim.core.broadphase import bin_particles
-
-    cutoff = 2.0 * float(st.radius.max()) + st.pairs.margin
-    nbins = np.maximum(1, np.floor(perpendicular_widths(st.h) / cutoff)).astype(np.int64)
-    bin_of = np.zeros(st.n, np.int64)
-    order = np.zeros(st.n, np.int64)
-    bin_particles(st.s, nbins, bin_of, np.zeros(int(np.prod(nbins)) + 1, np.int64), order)
-    return renumber(st, order)
-
-
 def locality(case, st, repeats: int, random_order: bool = False) -> dict:
     """ns per contact update of the default solve: the packing's numbering (the generator's, random in space;
     a tiled packing: copy by copy) vs grains renumbered by bin and, with random_order, renumbered at random
     (the numbering a genuine packing of that size would have), on the first captured problems of each
     (interleaved repeats)."""
+    from cdsim.renumber import renumber, renumber_by_bin
+
     states = {"generator_order": st, "bin_order": renumber_by_bin(st)}
     if random_order:
         states["random_order"] = renumber(st, np.random.default_rng(1).permutation(st.n))
@@ -810,7 +775,9 @@ def _settings(quick: bool, n: int, dim: int = 2) -> dict:
     big = n > 10000
     if quick:
         return dict(prep=prep, steps=3 if big else 10, repeats=2 if big else 3, threads_steps=3)
-    return dict(prep=prep, steps=4 if big else 30, repeats=3 if big else 5, threads_steps=3 if big else 8)
+    # 12 steps at 10^5: the automatic alert follows the fastest grain, so the solver contacts per grain vary by
+    # +-10 % from step to step (3.3-4.1 per sphere); 4 steps gave a median 12 % above the 10^4 one (noise)
+    return dict(prep=prep, steps=12 if big else 30, repeats=3 if big else 5, threads_steps=3 if big else 8)
 
 
 def preparation_note(dim: int, n: int) -> str:
@@ -1053,7 +1020,7 @@ MODEL_COLS = [
     ("detect_kernel_generic_us_per_particle", "detection d-generic kernel µs/particle", "{:.3f}"),
     ("perm_identity_ns_per_update", "Verlet order via index ns/update", "{:.1f}"),
     ("shuffled_ns_per_update", "shuffled order ns/update", "{:.1f}"),
-    ("generator_order_ns_per_update", "grains in generator order ns/update", "{:.1f}"),
+    ("generator_order_ns_per_update", "grains in the run's order ns/update", "{:.1f}"),
     ("bin_order_ns_per_update", "grains renumbered by bin ns/update", "{:.1f}"),
     ("random_order_ns_per_update", "tiled packing renumbered at random ns/update", "{:.1f}"),
 ]
@@ -1068,7 +1035,7 @@ MODEL_COLS_3D = [
     ("reference_sweep_ns_per_update", "generic reference sweep (kernel 0) ns/update", "{:.1f}"),
     ("perm_identity_ns_per_update", "contact order via index ns/update", "{:.1f}"),
     ("shuffled_ns_per_update", "shuffled order ns/update", "{:.1f}"),
-    ("generator_order_ns_per_update", "grains in generator order ns/update", "{:.1f}"),
+    ("generator_order_ns_per_update", "grains in the run's order ns/update", "{:.1f}"),
     ("bin_order_ns_per_update", "grains renumbered by bin ns/update", "{:.1f}"),
     ("random_order_ns_per_update", "tiled packing renumbered at random ns/update", "{:.1f}"),
 ]

@@ -14,10 +14,15 @@ import typer
 
 from cdsim import __version__
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+# rich_markup_mode=None: click's plain help. typer's rich help panel (typer.rich_utils) prints every option's
+# display_type_rich(), flags included, so every flag (--quiet, --json, --help) read "<bool>"; the plain
+# formatter leaves the type out for flags (TyperOption.get_help_record) and shows metavars as given.
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="Contact Dynamics of rigid disks in a fully periodic, stress- or strain-controlled cell.")
 
-SET_HELP = "Override a case value: key.path=value (TOML value; lists are 0-based: stages.1.control.xy.strain_rate=0.05)"
+SET_HELP = ("Override a case value: key.path=value (TOML value; lists are 0-based: "
+            "stages.1.control.xy.strain_rate=0.05); repeatable")
+SET_METAVAR = "KEY=VALUE"
 
 
 def _version(value: bool):
@@ -49,8 +54,8 @@ def _load(case_path: Path, overrides: list[str]):
 
 
 @app.command()
-def validate(case: Path = typer.Argument(..., help="case file (TOML)"),
-             set_: list[str] | None = typer.Option(None, "--set", help=SET_HELP)):
+def validate(case: Path = typer.Argument(..., metavar="CASE", help="case file (TOML)"),
+             set_: list[str] | None = typer.Option(None, "--set", metavar=SET_METAVAR, help=SET_HELP)):
     """Check a case: print 'ok' (exit 0) or every problem with its TOML key (exit 2)."""
     c = _load(case, set_ or [])
     from cdsim.initial import feasibility_problems
@@ -62,11 +67,11 @@ def validate(case: Path = typer.Argument(..., help="case file (TOML)"),
 
 
 @app.command()
-def run(case: Path = typer.Argument(..., help="case file (TOML)"),
+def run(case: Path = typer.Argument(..., metavar="CASE", help="case file (TOML)"),
         output: Path | None = typer.Option(None, "-o", "--output", help="run folder (default: output.directory)"),
         overwrite: bool = typer.Option(False, "--overwrite", help="replace the run files of an existing folder"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar and no summary (batch jobs)"),
-        set_: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
+        set_: list[str] | None = typer.Option(None, "--set", metavar=SET_METAVAR, help=SET_HELP),
         json_out: bool = typer.Option(False, "--json", help="print summary.json on stdout at the end"),
         resume_: bool = typer.Option(False, "--resume", help="continue the unfinished run of this case in the folder "
                                      "(as cdsim resume), leave a finished one as it is, else start it")):
@@ -104,9 +109,9 @@ def run(case: Path = typer.Argument(..., help="case file (TOML)"),
 
 
 @app.command()
-def resume(run_dir: Path = typer.Argument(..., help="run folder with case.toml and checkpoint.h5"),
-           quiet: bool = typer.Option(False, "--quiet", "-q"),
-           json_out: bool = typer.Option(False, "--json")):
+def resume(run_dir: Path = typer.Argument(..., metavar="RUN", help="run folder with case.toml and checkpoint.h5"),
+           quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar and no summary (batch jobs)"),
+           json_out: bool = typer.Option(False, "--json", help="print summary.json on stdout at the end")):
     """Continue an interrupted run from its checkpoint.h5 (same final state as an uninterrupted run)."""
     from cdsim.run import RunInputError, print_summary, resume_run
 
@@ -124,10 +129,11 @@ def resume(run_dir: Path = typer.Argument(..., help="run folder with case.toml a
 
 
 @app.command()
-def init(scene: str = typer.Argument(..., help="demo | iso-compression | biaxial | simple-shear | mixed | "
+def init(scene: str = typer.Argument(..., metavar="SCENE",
+                                     help="demo | iso-compression | biaxial | simple-shear | mixed | "
                                           "iso-compression-3d | triaxial-3d | simple-shear-3d | jamming-3d"),
          output: Path | None = typer.Option(None, "-o", "--output", help="file to write (default SCENE.toml)"),
-         overwrite: bool = typer.Option(False, "--overwrite")):
+         overwrite: bool = typer.Option(False, "--overwrite", help="replace the file if it exists")):
     """Write a commented template case for a named scene."""
     from cdsim.templates import TEMPLATES, template_text
 
@@ -149,11 +155,13 @@ def warmup():
 
 
 @app.command()
-def plot(run_dir: Path = typer.Argument(..., help="run folder"),
+def plot(run_dir: Path = typer.Argument(..., metavar="RUN", help="run folder"),
          out: Path | None = typer.Option(None, "--out", help="folder for the figures (default RUN/plots)"),
-         strain: str = typer.Option("auto", "--strain", help="x axis 'against strain': auto (accumulated strain "
+         strain: str = typer.Option("auto", "--strain", metavar="auto|COLUMN",
+                                    help="x axis 'against strain': auto (accumulated strain "
                                     "sum |d strain|) or a log.csv column, e.g. strain_xy")):
-    """PNG figures of stress, p, q/p, packing fraction, coordination and iterations against strain and time."""
+    """PNG figures of stress, p, q/p, the stress ratio mu* of shear stages, packing fraction, coordination and
+    iterations against strain and time."""
     from cdsim.post.plots import plot_run
     from cdsim.post.runfolder import NotARunError
 
@@ -166,7 +174,7 @@ def plot(run_dir: Path = typer.Argument(..., help="run folder"),
 
 
 @app.command()
-def info(run: Path = typer.Argument(..., help="run folder, or a checkpoint.h5 file"),
+def info(run: Path = typer.Argument(..., metavar="RUN", help="run folder, or a checkpoint.h5 file"),
          json_out: bool = typer.Option(False, "--json", help="print the information as JSON")):
     """Short summary of a run folder (finished, running or crashed) or of a checkpoint.h5 file."""
     from cdsim.post.runfolder import NotARunError, format_info, json_clean, run_info
@@ -179,7 +187,7 @@ def info(run: Path = typer.Argument(..., help="run folder, or a checkpoint.h5 fi
 
 
 @app.command()
-def analyze(run_dir: Path = typer.Argument(..., help="run folder"),
+def analyze(run_dir: Path = typer.Argument(..., metavar="RUN", help="run folder"),
             snapshot: int = typer.Option(-1, "--snapshot", help="snapshot index, 0-based (negative: from the end; "
                                          "default -1 = last)"),
             out: Path | None = typer.Option(None, "--out", help="folder for the results (default RUN/analysis)"),
@@ -198,13 +206,70 @@ def analyze(run_dir: Path = typer.Argument(..., help="run folder"),
     typer.echo(json.dumps(json_clean(res), indent=2) if json_out else format_analysis(res))
 
 
+@app.command("export")
+def export_frames(run_dir: Path = typer.Argument(..., metavar="RUN", help="run folder (with snapshots.h5)"),
+                  fmt: str = typer.Option(..., "--format", "-f", metavar="FMT",
+                                          help="vtu (VTK XML + .pvd), vtk (legacy VTK + .vtk.series), gsd "
+                                               "(HOOMD trajectory with the cell, for OVITO), xyz (extended XYZ) or "
+                                               "lammps-data (LAMMPS sphere data file): the last two are packings "
+                                               "that particles.from reads back; case-insensitive"),
+                  output: Path = typer.Option(..., "-o", "--output", metavar="DIR",
+                                              help="folder to write (created if missing)"),
+                  frames: str = typer.Option("all", "--frames", metavar="SPEC",
+                                             help="all (default), last, an index (negative from the end), a "
+                                                  "slice a:b:c, or a comma list of these"),
+                  overwrite: bool = typer.Option(False, "--overwrite",
+                                                 help="replace files of the same names in the folder")):
+    """Write snapshot frames for meshio, ParaView (.pvd), OVITO (GSD) or as packings (extended XYZ, LAMMPS data) that
+    particles.from reads back (docs/export.md)."""
+    from cdsim.io.export import ExportError, export_run
+
+    try:
+        res = export_run(run_dir, output, fmt, frames=frames, overwrite=overwrite)
+    except ExportError as e:
+        _fail_input([(e.option, e.message)])
+    typer.echo(f"{len(res.frames)} frame(s) as {res.format}: wrote {len(res.files)} files to {res.out_dir}")
+
+
+@app.command("export-problem")
+def export_problem_cmd(state: Path = typer.Argument(..., metavar="STATE",
+                                                    help="run folder, its checkpoint.h5, or any state file "
+                                                         "particles.from accepts (with --case)"),
+                       output: Path = typer.Option(..., "-o", "--output", metavar="FILE",
+                                                    help="FCLIB HDF5 file to write"),
+                       case: Path | None = typer.Option(None, "--case", metavar="CASE",
+                                                        help="case file (TOML); default: case.toml beside STATE"),
+                       stage: int | None = typer.Option(None, "--stage", metavar="K",
+                                                        help="whose controls apply (0-based); default: the "
+                                                             "state's stage"),
+                       overwrite: bool = typer.Option(False, "--overwrite", help="replace the file if it exists")):
+    """Write the next step's frictional contact problem, warm start and cdsim's solution as an FCLIB file
+    (docs/fclib.md). Exit 2 on bad input or a stage with a stress-controlled cell component."""
+    from cdsim.fclib import ExportError as FclibError
+    from cdsim.fclib import export_file
+
+    try:
+        ex, notes = export_file(state, output, case, stage, overwrite=overwrite)
+    except FclibError as e:
+        _fail_input([("", str(e))])
+    for n in notes:
+        typer.echo(f"note: {n}", err=True)
+    m = ex.meta
+    typer.echo(f"wrote {ex.path}: {ex.dim}D, {ex.n} contacts, W {ex.W.shape[0]} x {ex.W.shape[1]} "
+               f"({ex.W.nnz} entries), step {m['step']} of stage {m['stage']} '{m['stage_name']}'; cdsim solution "
+               f"in {ex.iterations} iterations ({'converged' if ex.converged else 'not converged'})")
+
+
 @app.command()
-def sweep(sweep_file: Path = typer.Argument(..., help="sweep file (TOML): base case, output root, grid and/or points"),
-          executor: str | None = typer.Option(None, "--executor", help="local (process pool, default) or dask"),
+def sweep(sweep_file: Path = typer.Argument(..., metavar="SWEEP",
+                                            help="sweep file (TOML): base case, output root, grid and/or points"),
+          executor: str | None = typer.Option(None, "--executor", metavar="local|dask",
+                                              help="local (process pool, default) or dask"),
           workers: int | None = typer.Option(None, "--workers", min=1,
                                              help="local worker processes / LocalCluster workers (default: CPUs)"),
           output: Path | None = typer.Option(None, "-o", "--output", help="output root (default: the file's output)"),
-          set_: list[str] | None = typer.Option(None, "--set", help=SET_HELP + "; applied to every point"),
+          set_: list[str] | None = typer.Option(None, "--set", metavar=SET_METAVAR,
+                                                help=SET_HELP + "; applied to every point"),
           dry_run: bool = typer.Option(False, "--dry-run", help="validate every point and print the plan; run nothing"),
           json_out: bool = typer.Option(False, "--json", help="print the result (or the plan) as JSON on stdout")):
     """Run a parameter sweep: one run folder per point and an index.csv; finished points are skipped on a rerun.
@@ -233,14 +298,16 @@ def sweep(sweep_file: Path = typer.Argument(..., help="sweep file (TOML): base c
     raise typer.Exit(res.exit_code)
 
 
-bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: accuracy against published values, speed.")
+bench_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None,
+                        help="Benchmarks: accuracy against published values, speed.")
 app.add_typer(bench_app, name="bench")
 
 
 @bench_app.command("accuracy")
 def bench_accuracy(quick: bool = typer.Option(False, "--quick", help="CI sizes (a few minutes)"),
                    out: Path | None = typer.Option(None, "--out", help="report folder"),
-                   only: list[str] | None = typer.Option(None, "--only", help="run only this case (repeatable)")):
+                   only: list[str] | None = typer.Option(None, "--only", metavar="CASE",
+                                                         help="run only this case (repeatable)")):
     """Published granular physics and analytic CD results, and speed against error (docs/accuracy.md).
 
     Writes accuracy.md / accuracy.json / figures in the report folder; exit 1 if a check fails."""
@@ -259,7 +326,7 @@ def bench_accuracy(quick: bool = typer.Option(False, "--quick", help="CI sizes (
 @bench_app.command("speed")
 def bench_speed(quick: bool = typer.Option(False, "--quick", help="N = 10^3 and 10^4 only, fewer steps (minutes)"),
                 out: Path | None = typer.Option(None, "--out", help="report folder"),
-                sizes: list[int] | None = typer.Option(None, "--sizes", help="grain counts (repeatable)"),
+                sizes: list[int] | None = typer.Option(None, "--sizes", metavar="N", help="grain counts (repeatable)"),
                 skip_jit: bool = typer.Option(False, "--skip-jit", help="do not measure the JIT compile times"),
                 dimension: int = typer.Option(2, "--dimension", help="2 (disks) or 3 (spheres)")):
     """Speed on dense sheared packings: contact updates/s, detection, s/step and s/unit strain, iterations,

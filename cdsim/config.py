@@ -18,7 +18,8 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from types import UnionType
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 from pydantic import (
     BaseModel,
@@ -144,13 +145,19 @@ class Particles(_Model):
     velocity_rms: NonNegFloat = Field(
         0.0, description="rms speed of random initial fluctuating velocities [m/s] (generated samples)"
     )
-    from_: str | None = Field(None, alias="from", description="path of a cdsim checkpoint.h5 to start from")
+    from_: str | None = Field(None, alias="from", description="file to start from: a cdsim checkpoint.h5, an "
+                              "extended XYZ file (.xyz, .extxyz) or a LAMMPS data file (.data, .lmp, data.*)")
+    format: Literal["cdsim", "extxyz", "lammps-data"] | None = Field(
+        None, description="format of the from file; unset: by its name (cdsim/io/packing_formats.py)"
+    )
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True, validate_default=True,
                               strict=True)
 
     @model_validator(mode="after")
     def _either_generated_or_loaded(self):
+        if self.from_ is None and self.format is not None:
+            raise ValueError("particles.format names the format of particles.from: give particles.from too")
         if self.from_ is None:
             missing = [k for k in ("count", "density", "radius") if getattr(self, k) is None]
             if missing:
@@ -536,6 +543,86 @@ def _describe_input(value) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+def _members(ann) -> list:
+    """The alternatives of an annotation, with Annotated, Optional and unions taken apart."""
+    while get_origin(ann) is Annotated:
+        ann = get_args(ann)[0]
+    if get_origin(ann) in (Union, UnionType):
+        return [m for a in get_args(ann) if a is not type(None) for m in _members(a)]
+    return [ann]
+
+
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    """The model class of the table at pydantic location ``loc`` (field names, list indices and the tags of
+    discriminated unions, as in ``ValidationError.errors()``), or None where the table is not a model."""
+    cands: list = [Case]
+    for part in loc:
+        models = [m for m in cands if isinstance(m, type) and issubclass(m, BaseModel)]
+        nxt: list = []
+        if isinstance(part, str) and len(models) > 1:   # a union tag: radius 'uniform', ...
+            nxt = [m for m in models if part in (m.__name__, *_literal_tags(m))]
+        if not nxt:
+            for m in cands:
+                origin = get_origin(m)
+                if isinstance(part, int) and origin is list:
+                    nxt += _members(get_args(m)[0])
+                elif isinstance(part, str) and origin is dict:
+                    nxt += _members(get_args(m)[1])
+                elif isinstance(part, str) and m in models:
+                    f = next((f for n, f in m.model_fields.items() if part in (n, f.alias)), None)
+                    if f is not None:
+                        nxt += _members(f.annotation)
+        if not nxt:
+            return None
+        cands = [m for c in nxt for m in _members(c)]
+    models = [m for m in cands if isinstance(m, type) and issubclass(m, BaseModel)]
+    return models[0] if len(models) == 1 else None
+
+
+def _literal_tags(model: type[BaseModel]) -> tuple:
+    f = model.model_fields.get("distribution")
+    return get_args(f.annotation) if f is not None and get_origin(f.annotation) is Literal else ()
+
+
+def _keys(model: type[BaseModel]) -> list[str]:
+    return [f.alias or n for n, f in model.model_fields.items()]
+
+
+def _did_you_mean(raw_loc: tuple, value) -> str:
+    """'; did you mean `cell.mass`?' for an unknown key: the closest valid key at that level (difflib), and,
+    when the unknown key holds a table of one key (``--set cel.mass=1``), the closest key inside it; else
+    the valid keys at that level."""
+    model = _model_at(raw_loc[:-1])
+    key = raw_loc[-1]
+    if model is None or not isinstance(key, str):
+        return ""
+    valid = _keys(model)
+    close = _closest(key, valid)
+    if close is None:
+        return f"; the keys here are {', '.join(valid)}"
+    path = [p for p in (_loc(raw_loc[:-1]), close) if p]
+    inner = _model_at((*raw_loc[:-1], close))
+    if inner is not None and isinstance(value, dict) and len(value) == 1:
+        sub = _closest(str(next(iter(value))), _keys(inner))
+        if sub is not None:
+            path.append(sub)
+    return f"; did you mean `{'.'.join(path)}`?"
+
+
+def _closest(key: str, valid: list[str]) -> str | None:
+    """The valid key closest to ``key``: difflib's ratio >= 0.6 (ties: the longer common prefix, then the
+    schema's order), or the only valid key that ``key`` (3 characters or more) begins."""
+    import difflib
+
+    scored = [(difflib.SequenceMatcher(None, key, v).ratio(), len(os.path.commonprefix([key, v])), -k, v)
+              for k, v in enumerate(valid)]
+    best = max((t for t in scored if t[0] >= 0.6), default=None)
+    if best is not None:
+        return best[3]
+    starts = [v for v in valid if len(key) >= 3 and v.startswith(key)]
+    return starts[0] if len(starts) == 1 else None
+
+
 def _pydantic_problems(err: ValidationError) -> list[tuple[str, str]]:
     problems = []
     seen = set()
@@ -543,7 +630,7 @@ def _pydantic_problems(err: ValidationError) -> list[tuple[str, str]]:
         loc = _loc(e["loc"])
         msg = e["msg"]
         if e["type"] == "extra_forbidden":
-            msg = "unknown key (typo?): not part of the case schema"
+            msg = "unknown key (typo?): not part of the case schema" + _did_you_mean(tuple(e["loc"]), e.get("input"))
         elif e["type"] == "missing":
             msg = "required key is missing"
         elif msg.startswith("Value error, "):

@@ -11,10 +11,13 @@ plain Signorini-Coulomb one:  u_n = (relative normal velocity) - c_n,  u_t = (re
 H (d nc, k N), k = 3 grain velocities in 2D (v_x, v_y, w_z), 6 in 3D (v, w): row block c holds
 frame_r . (v_j - v_i) and the rotational part of cdsim/core/contact.relative_velocity (2D: u_t gets
 -r_i w_i - r_j w_j; 3D, with Omega = r_i w_i + r_j w_j: u_t1 gets -Omega . t2, u_t2 gets +Omega . t1);
-M^-1 = diag(1/m per translation, 1/I per rotation). Only for steps without a stress-controlled cell
-component (the cell body would add a dense rank-(number of components) term to W). The oracle: after any
-cdsim solve of the same problem from the same start, the contact velocities computed from the grains
-equal W r + q to round-off (tests/test_solver_variants.py).
+M^-1 = diag(1/m per translation, 1/I per rotation). H and W are scipy.sparse (one builder,
+:func:`contact_operator`; 10^5 contacts in seconds); ``export_problem(pb)`` densifies W (small problems),
+``export_problem(pb, sparse=True)`` keeps it sparse. Only for steps without a stress-controlled cell component
+(the cell body would add a dense rank-(number of components) term to W). The oracle: after any cdsim solve of
+the same problem from the same start, the contact velocities computed from the grains equal W r + q to
+round-off (tests/test_solver_variants.py, tests/test_fclib.py). The FCLIB file of a step: cdsim/fclib.py,
+docs/fclib.md.
 
 A problem ``pb`` is a :class:`cdsim.bench_speed.Problem` (or anything with n, C (Contacts), v_free, w_free,
 inv_m, inv_I, cell, mu).
@@ -30,9 +33,12 @@ def _dofs(d: int) -> tuple[int, list[int]]:
     return (3, [2]) if d == 2 else (6, [0, 1, 2])
 
 
-def contact_operator(pb) -> tuple[np.ndarray, np.ndarray]:
-    """(H dense (d nc, k N), M^-1 diagonal (k N,)) of a captured problem. Dense: meant for the
-    few-thousand-contact problems of the Siconos comparison (its 2D driver densifies W anyway)."""
+def contact_operator(pb):
+    """(H, M^-1) of a captured problem: H (d nc, k N) sparse CSR, M^-1 (k N,) the diagonal. The one builder of
+    the operator: every entry of contact.relative_velocity's formula, as (row, column, value) triplets, summed by
+    scipy (a grain touching two images of one grain adds up). Memory and time O(contacts)."""
+    import scipy.sparse as sps
+
     C = pb.C
     nc = pb.n
     d = C.frame.shape[1]
@@ -41,24 +47,38 @@ def contact_operator(pb) -> tuple[np.ndarray, np.ndarray]:
     i = C.i[:nc].astype(np.int64)
     j = C.j[:nc].astype(np.int64)
     F = C.frame[:nc]                      # (nc, d, d) rows n, t1[, t2]
-    H = np.zeros((d * nc, k * N))
-    rows = d * np.arange(nc)
-    for r in range(d):
+    rows = d * np.arange(nc, dtype=np.int64)
+    R, Cc, V = [], [], []
+    for r in range(d):                    # translations: frame_r . (v_j - v_i)
         for a in range(d):
-            H[rows + r, k * j + a] += F[:, r, a]
-            H[rows + r, k * i + a] -= F[:, r, a]
+            R += [rows + r, rows + r]
+            Cc += [k * j + a, k * i + a]
+            V += [F[:, r, a], -F[:, r, a]]
     ri, rj = C.ri[:nc], C.rj[:nc]
-    if d == 2:
-        H[rows + 1, k * i + 2] -= ri
-        H[rows + 1, k * j + 2] -= rj
-    else:
+    if d == 2:                            # u_t -= r_i w_i + r_j w_j
+        R += [rows + 1, rows + 1]
+        Cc += [k * i + 2, k * j + 2]
+        V += [-ri, -rj]
+    else:                                 # Omega = r_i w_i + r_j w_j: u_t1 -= Omega . t2, u_t2 += Omega . t1
         for a in range(3):
-            H[rows + 1, k * i + 3 + a] -= ri * F[:, 2, a]
-            H[rows + 1, k * j + 3 + a] -= rj * F[:, 2, a]
-            H[rows + 2, k * i + 3 + a] += ri * F[:, 1, a]
-            H[rows + 2, k * j + 3 + a] += rj * F[:, 1, a]
+            R += [rows + 1, rows + 1, rows + 2, rows + 2]
+            Cc += [k * i + 3 + a, k * j + 3 + a, k * i + 3 + a, k * j + 3 + a]
+            V += [-ri * F[:, 2, a], -rj * F[:, 2, a], ri * F[:, 1, a], rj * F[:, 1, a]]
+    H = sps.coo_matrix((np.concatenate(V), (np.concatenate(R), np.concatenate(Cc))), shape=(d * nc, k * N)).tocsr()
     minv = np.concatenate([np.repeat(pb.inv_m[:, None], d, 1), np.repeat(pb.inv_I[:, None], k - d, 1)], 1).ravel()
     return H, minv
+
+
+def delassus(H, minv):
+    """W = H M^-1 H^T (sparse CSR, sorted indices, exactly symmetric: the product symmetrised, (W + W^T) / 2,
+    which moves entries by round-off only). nnz ~ d^2 nc (1 + 2 (contacts per grain - 1))."""
+    import scipy.sparse as sps
+
+    W = (H @ sps.diags(minv) @ H.T).tocsr()
+    W = ((W + W.T) * 0.5).tocsr()
+    W.sum_duplicates()
+    W.sort_indices()
+    return W
 
 
 def _grain_vector(v, w) -> np.ndarray:
@@ -80,17 +100,24 @@ def _affine_and_targets(pb) -> np.ndarray:
     return u.ravel()
 
 
-def export_problem(pb) -> dict:
-    """dim, W (dense), q, mu, r0 (the warm start) of a captured problem, in the contact-frame block convention."""
-    if pb.cell.comps.shape[0] > 0:
+def stress_controlled(pb) -> bool:
+    """Whether the problem's cell has stress-controlled components (a body of the sweep: not in W)."""
+    return pb.cell.comps.shape[0] > 0
+
+
+def export_problem(pb, sparse: bool = False) -> dict:
+    """dim, W, q, mu (per contact), r0 (the warm start) of a captured problem, in the contact-frame block
+    convention (module doc). W: the sparse CSR of :func:`delassus` with sparse=True (any size: the FCLIB export,
+    the Siconos comparison), else densified from it (small problems: the solver tests)."""
+    if stress_controlled(pb):
         raise ValueError("export_problem: a step with stress-controlled cell components (the cell body is not "
                          "in W)")
     d = pb.C.frame.shape[1]
     H, minv = contact_operator(pb)
-    W = (H * minv[None, :]) @ H.T
+    W = delassus(H, minv)
     q = H @ _grain_vector(pb.v_free, pb.w_free) + _affine_and_targets(pb)
     r0 = pb.C.P[:pb.n].ravel().copy()
-    return {"dim": d, "W": W, "q": q, "mu": np.full(pb.n, pb.mu), "r0": r0}
+    return {"dim": d, "W": W if sparse else W.toarray(), "q": q, "mu": np.full(pb.n, pb.mu), "r0": r0}
 
 
 def contact_velocities(pb, v, w, hdot=None) -> np.ndarray:
@@ -143,9 +170,8 @@ def natural_map_residual(W, q, mu, r, dim: int | None = None) -> float:
 def save_npz(path, prob: dict) -> None:
     """The .npz of ../shared/tools/siconos_fc.py: dim, q, mu, r0 and W in CSR parts (W_data, W_indices,
     W_indptr, W_shape)."""
-    W = prob["W"]
-    nz = W != 0.0
-    indptr = np.concatenate([[0], np.cumsum(nz.sum(1))]).astype(np.int64)
-    rows_, cols_ = np.nonzero(nz)
-    np.savez(path, dim=int(prob["dim"]), q=prob["q"], mu=prob["mu"], r0=prob["r0"], W_data=W[rows_, cols_],
-             W_indices=cols_, W_indptr=indptr, W_shape=np.array(W.shape))
+    import scipy.sparse as sps
+
+    W = sps.csr_matrix(prob["W"])
+    np.savez(path, dim=int(prob["dim"]), q=prob["q"], mu=prob["mu"], r0=prob["r0"], W_data=W.data,
+             W_indices=W.indices, W_indptr=W.indptr, W_shape=np.array(W.shape))

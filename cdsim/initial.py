@@ -2,7 +2,8 @@
 
 Also the feasibility checks that need the sample itself (``cdsim validate`` runs them): the cell must be
 at least two largest diameters plus the search margin wide in every direction, and a ``from`` file must
-be a readable cdsim state of the same dimension.
+be a readable cdsim state of the same dimension, or a packing file (extended XYZ, LAMMPS data:
+cdsim/io/packing_formats.py) without errors and without grains overlapping deeper than the run accepts.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from cdsim.generate import (
     sample_radii,
 )
 from cdsim.io.checkpoint import NotAStateError, load_state
+from cdsim.io.packing_formats import PackingFormatError, deep_overlaps, packing_format, read_packing
 from cdsim.state import Energy, PairList, SimState, angular_array, grain_mass_inertia
 from cdsim.step import AUTO_MARGIN
 
@@ -40,6 +42,47 @@ def resolve_from_path(case: Case, base_dir: Path | None) -> Path:
     except (OSError, ValueError):  # an unusable path (embedded NUL, too long): load_state says so
         pass
     return p
+
+
+def from_format(case: Case, path: Path) -> str:
+    """The format of the particles.from file: particles.format, else by the file's name."""
+    return case.particles.format or packing_format(path)
+
+
+def imported_state(case: Case, path: Path, fmt: str) -> SimState:
+    """The state of a packing file (extended XYZ, LAMMPS data): positions, radii, cell, velocities and spins
+    from the file, masses from its densities (LAMMPS) or from particles.density, ids from the file. Raises
+    CaseError naming particles.from (with the file's line and column) or particles.density."""
+    try:
+        pk = read_packing(path, fmt, case.dim)
+    except PackingFormatError as e:
+        raise CaseError([("particles.from", str(e))]) from None
+    density = pk.density if case.particles.density is None else case.particles.density
+    if density is None:
+        what = "an extended XYZ file" if fmt == "extxyz" else f"a {fmt} file"
+        raise CaseError([("particles.density", f"required with particles.from = {str(path)!r}: {what} holds no "
+                                               "density (give the grain density in kg/m^3)")])
+    st = state_from_arrays(pk.position, pk.radius, pk.h, density=density, velocities=pk.velocity,
+                           angular_velocities=pk.angular_velocity)
+    st.ids = pk.ids.copy()
+    bad = state_problems(st, path)
+    if bad:
+        raise CaseError([("particles.from", b) for b in bad])
+    from cdsim.run import GUARD_OVERLAP
+
+    rmin = float(st.radius.min())
+    count, worst = deep_overlaps(st.s, st.radius, st.h, GUARD_OVERLAP * rmin)
+    if worst is not None:
+        i, j, ov = worst
+        li, lj = int(pk.line[i]), int(pk.line[j])
+        more = f"; {count} pairs overlap that deeply" if count > 1 else ""
+        who = (f"atom-IDs {int(st.ids[i]) + 1}, {int(st.ids[j]) + 1}" if fmt == "lammps-data"
+               else f"ids {int(st.ids[i])}, {int(st.ids[j])}")
+        raise CaseError([("particles.from", str(PackingFormatError(
+            path, lj, 1, f"the grains of lines {li} and {lj} ({who}) overlap by {ov:.4g}, deeper than a run accepts "
+                         f"({GUARD_OVERLAP:g} x the smallest radius = {GUARD_OVERLAP * rmin:.4g}: the divergence "
+                         f"guard would stop it){more}")))])
+    return st
 
 
 def state_problems(st: SimState, path) -> list[str]:
@@ -81,7 +124,15 @@ def feasibility_problems(case: Case, base_dir: Path | None = None) -> list[tuple
     """Checks that need the sample (radii and cell) rather than the schema alone."""
     problems = []
     dim = case.dim
-    if case.particles.from_ is not None:
+    if case.particles.from_ is not None and from_format(case, resolve_from_path(case, base_dir)) != "cdsim":
+        path = resolve_from_path(case, base_dir)
+        try:
+            st = imported_state(case, path, from_format(case, path))
+        except CaseError as e:
+            return e.problems
+        radius, h = st.radius, st.h
+        where = "particles.from"
+    elif case.particles.from_ is not None:
         path = resolve_from_path(case, base_dir)
         try:
             st, _ = load_state(path)
@@ -202,15 +253,19 @@ def initial_state(case: Case, base_dir: Path | None = None) -> SimState:
     dim = case.dim
     if case.particles.from_ is not None:
         path = resolve_from_path(case, base_dir)
-        try:
-            st, _ = load_state(path)
-        except NotAStateError as e:
-            raise CaseError([("particles.from", str(e))]) from None
-        bad = state_problems(st, path)
-        if bad:
-            raise CaseError([("particles.from", b) for b in bad])
-        if case.particles.density is not None:
-            st.mass, st.inertia = grain_mass_inertia(st.radius, case.particles.density, dim)
+        fmt = from_format(case, path)
+        if fmt != "cdsim":
+            st = imported_state(case, path, fmt)
+        else:
+            try:
+                st, _ = load_state(path)
+            except NotAStateError as e:
+                raise CaseError([("particles.from", str(e))]) from None
+            bad = state_problems(st, path)
+            if bad:
+                raise CaseError([("particles.from", b) for b in bad])
+            if case.particles.density is not None:
+                st.mass, st.inertia = grain_mass_inertia(st.radius, case.particles.density, dim)
         # a new case starts its clocks, strains and budgets at this state; velocities, contacts and
         # their impulses (the warm start) are kept
         st.T_acc = np.eye(dim, dtype=np.int64)

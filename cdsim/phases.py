@@ -46,17 +46,27 @@ def warm_start(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody) -> None:
 def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, max_it, use_max, relax=1.0,
           tangential=True, order=None, symmetric=False, blocks=None, kernel=None):
     """Nonlinear Gauss-Seidel (cdsim/core/sweep.py). order: a contact permutation (default: the contact order);
-    blocks: (bstart, nblocks, part) of sweep.strip_blocks for the strip-parallel sweep; kernel: the sweep kernel
-    (default: the d-specialised one). Returns (iterations, converged, criterion)."""
+    blocks: (bstart, nblocks, part) of sweep.strip_blocks for the strip-parallel sweep (nblocks > 1; one block
+    is the serial sweep over order); kernel: the sweep kernel, None or d the d-specialised one, 0 the generic
+    reference sweep. Returns (iterations, converged, criterion).
+
+    The variant reaches sweep.solve as argument TYPES (None or not: see there), so that numba compiles, and
+    caches, only the sweeps this call runs: a 2D serial run never compiles the 3D, reference or parallel
+    sweeps."""
     d = v.shape[1]
+    if kernel is None or kernel == SWEEP_KERNEL[d]:
+        reference = None
+    elif kernel == 0:
+        reference = True
+    else:
+        raise ValueError(f"kernel {kernel!r}: a {d}D problem takes None, {SWEEP_KERNEL[d]} or 0 (the reference)")
     perm = np.zeros(0, np.int64) if order is None else order
-    if blocks is None:
-        bstart, nblocks, part = np.zeros(2, np.int64), 1, np.zeros((1, 4))
+    if blocks is None or blocks[1] <= 1:
+        bstart, nblocks, part = None, 1, None
     else:
         bstart, nblocks, part = blocks
-    k = SWEEP_KERNEL[d] if kernel is None else kernel
-    return sweep.solve(n, k, contact.DIM[d], perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu,
-                       relax, tangential, tol, min_it, max_it, use_max)
+    return sweep.solve(n, contact.DIM[d], reference, perm, True if symmetric else None, bstart, nblocks, part, C, v,
+                       w, inv_m, inv_I, cell, mu, relax, tangential, tol, min_it, max_it, use_max)
 
 
 def contact_report(n, C: Contacts, mu, v, w, hdot, dt, M):

@@ -166,6 +166,7 @@ class Run:
         self.started = history.get("started") or _now()
         self.resumes = int(history.get("resumes", -1)) + 1 if history else 0
         self.sim_s_before = float(history.get("simulation_s", 0.0))
+        self.sim_cpu_before = float(history.get("simulation_cpu_s", 0.0))
         self.stage_results = [StageResult(**r) for r in history.get("stages", [])]
         if self.stage_results and self.stage_results[-1].end_reason == "interrupted":
             self.stage_results.pop()  # the resumed stage is reported once, when it really ends
@@ -243,12 +244,18 @@ class Run:
                          normal_force=P[:, 0] / dt, tangential_force=tangential,
                          particle_i=st.ids[pi], particle_j=st.ids[pj], h=h, mass=st.mass, hdot=st.hdot)
 
+    def _sim_cpu(self) -> float:
+        """CPU seconds of this process since the stepping started (all threads), plus those of earlier
+        sessions of the run: on a shared machine the measure that other jobs do not inflate."""
+        return self.sim_cpu_before + (time.process_time() - self.c_sim if hasattr(self, "c_sim") else 0.0)
+
     def _history(self) -> dict:
         """What summary.json reports about the whole run, kept in the checkpoint across resumes."""
         now = time.perf_counter()
         return {"stages": [r.__dict__ for r in self.stage_results], "events": self.events,
                 "started": self.started, "resumes": self.resumes,
                 "simulation_s": self.sim_s_before + (now - self.t_sim if hasattr(self, "t_sim") else 0.0),
+                "simulation_cpu_s": self._sim_cpu(),
                 "overrides": self.overrides,
                 "loop": {"unconverged": self.unconverged, "last_snap_strain": self.last_snap_strain}}
 
@@ -336,9 +343,12 @@ class Run:
             # the sample first: a case whose sample cannot be generated is bad input (exit 2) and gets no
             # run files (only the empty folder, removed by run_case)
             from cdsim.config import CaseError
+            from cdsim.renumber import spatially_ordered
 
             try:
-                st0 = initial_state(case, self.base_dir)
+                # from SPATIAL_ORDER_MIN grains the run starts renumbered by bin (memory locality of the
+                # sweep; cdsim.renumber): once, here, never on resume (the checkpoint keeps the numbering)
+                st0 = spatially_ordered(initial_state(case, self.base_dir))
             except CaseError as e:
                 raise RunInputError("; ".join(f"{p}: {m}" if p else m for p, m in e.problems)) from None
             ov = "".join(f"\n#   --set {o}" for o in self.overrides)
@@ -360,6 +370,7 @@ class Run:
 
         self.jit_s = warmup(dim)
         self.t_sim = time.perf_counter()
+        self.c_sim = time.process_time()
         self.stepper = Stepper(case, st)
         resume_after = st.step if resuming else None
         from cdsim.io.snapshots import SnapshotWriter
@@ -568,7 +579,8 @@ class Run:
             "stages": [r.__dict__ for r in self.stage_results],
             "final": final,
             "energy_run": st.energy_run.as_dict(),
-            "timings": {"jit_s": self.jit_s, "simulation_s": sim_s, "total_s": now - self.t_start,
+            "timings": {"jit_s": self.jit_s, "simulation_s": sim_s, "simulation_cpu_s": self._sim_cpu(),
+                        "total_s": now - self.t_start,
                         "steps_per_s": (st.step / sim_s) if sim_s > 0 else None},
             "versions": {"python": platform.python_version(), "numpy": np.__version__,
                          "numba": numba.__version__, "h5py": h5py.__version__},
@@ -764,7 +776,9 @@ def run_or_resume(case: Case, out_dir: str | os.PathLike, *, case_source: str = 
                   progress: bool = False, overrides: list[str] | None = None) -> RunResult:
     """``cdsim run --resume``: continue the run in ``out_dir`` if it holds an unfinished run of this very case
     (same resolved case; RunInputError if it holds another one), report a finished one as it is, else start
-    the run. Safe to repeat in a batch script until it exits with something other than 130/143."""
+    the run. A run stopped by a safety limit with ``until.on_limit = "stop"`` counts as finished (exit code 3
+    again, nothing run): "stop" means its later stages are not run; ``cdsim resume`` (``resume_run``) runs
+    them on request. Safe to repeat in a batch script until it exits with something other than 130/143."""
     from cdsim.config import CaseError, load_case
     from cdsim.io.checkpoint import NotAStateError, load_state
 
@@ -784,14 +798,30 @@ def run_or_resume(case: Case, out_dir: str | os.PathLike, *, case_source: str = 
         return run_case(case, out, overwrite=True, case_source=case_source, base_dir=base_dir,
                         progress=progress, overrides=overrides)
     try:
-        st, _ = load_state(out / "checkpoint.h5")
+        st, attrs = load_state(out / "checkpoint.h5")
     except NotAStateError as e:
         raise RunInputError(f"cannot resume: {e}") from None
-    if st.stage >= len(case.stages):
+    # a run stopped by a safety limit with until.on_limit = "stop" is finished too: its checkpoint sits at the
+    # start of the next stage, which "stop" means not to run (only an explicit `cdsim resume` runs it)
+    try:
+        ended = json.loads(attrs.get("run_history", "{}") or "{}").get("stages") or []
+    except (TypeError, ValueError):
+        ended = []
+    last = ended[-1] if ended and isinstance(ended[-1], dict) else {}
+    stopped = (st.stage < len(case.stages) and st.stage_step == 0 and last.get("end_reason") == "limit"
+               and last.get("index") == st.stage - 1 and case.stages[st.stage - 1].until.on_limit == "stop")
+    if st.stage >= len(case.stages) or stopped:
         try:
             summary = json.loads((out / "summary.json").read_text())
         except (OSError, ValueError):
             summary = {}
+        if stopped:
+            code = int(summary.get("exit_code", EXIT_LIMIT))
+            message = (f"{out}: stopped before at the safety limit of stage '{last.get('name', '')}' "
+                       "(until.on_limit = 'stop'), nothing to do; the later stages run only with: "
+                       f"cdsim resume {out}")
+            return RunResult(code, summary.get("status", "limit_reached"), message, out, summary,
+                             already_finished=True)
         code = int(summary.get("exit_code", EXIT_OK))
         return RunResult(code, summary.get("status", "completed"), f"{out}: finished before, nothing to do",
                          out, summary, already_finished=True)
@@ -828,29 +858,149 @@ def resume_run(run_dir: str | os.PathLike, *, progress: bool = False) -> RunResu
                history=history or {"resumes": 0}).execute()
 
 
+#: the window of the shear plateau in the terminal summary: rows of the shear stage whose shear strain is at
+#: least this fraction of the stage's final shear strain (0.5: the last half of the shear)
+PLATEAU_FROM = 0.5
+#: a stage counts as a shear for the summary when its largest off-diagonal stage strain reaches this
+SHEAR_MIN_STRAIN = 0.05
+
+
+#: the log.csv columns the shear plateau of the summary reads
+_PLATEAU_COLUMNS = ("step", "stage", "stage_index", "p", "packing_fraction", "coordination",
+                    *(f"stage_strain_{c}" for c in ("xy", "xz", "yz")),
+                    *(f"stress_{c}" for c in ("xx", "yy", "zz", "xy", "xz", "yz")))
+
+
+def _read_log(path: Path, columns=_PLATEAU_COLUMNS) -> list[dict] | None:
+    """The rows of log.csv, only ``columns`` (those it has), as floats (``stage`` as text); None when it
+    cannot be read. A last line left incomplete by a kill is dropped."""
+    import csv
+
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rd = csv.reader(f)
+            header = next(rd, None)
+            if not header:
+                return None
+            idx = {c: header.index(c) for c in columns if c in header}
+            out = []
+            for row in rd:
+                if len(row) != len(header):
+                    continue
+                d = {}
+                try:
+                    for c, i in idx.items():
+                        d[c] = row[i] if c == "stage" else float(row[i])
+                except ValueError:
+                    continue
+                out.append(d)
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return None
+    return out
+
+
+def shear_plateau(run_dir: str | os.PathLike, plateau_from: float = PLATEAU_FROM) -> dict | None:
+    """The stress ratio and packing fraction of the last stage of a run folder, if that stage is a shear.
+
+    The shear component kl (k < l) is the off-diagonal component with the largest |stage_strain_kl| at the
+    stage's last log row; the stage is a shear when that strain reaches SHEAR_MIN_STRAIN. tau = -sign(gamma)
+    sigma_kl (compression positive: a packing resisting a positive shear has sigma_kl < 0), sigma_n =
+    sigma_ll (the normal stress on the shear plane), mu* = tau / sigma_n, each row's ratio averaged over the
+    log rows whose |stage_strain_kl| >= plateau_from x |gamma_end| (the last half by default). Returns None
+    when there is no log.csv or no such stage."""
+    rows = _read_log(Path(run_dir) / "log.csv")
+    if not rows:
+        return None
+    last = rows[-1]
+    k_stage = last.get("stage_index")
+    stage_rows = [r for r in rows if r.get("stage_index") == k_stage]
+    before = [r for r in rows if r.get("stage_index") != k_stage and r["step"] < stage_rows[0]["step"]]
+    offdiag = [c for c in ("xy", "xz", "yz") if f"stage_strain_{c}" in last and f"stress_{c}" in last]
+    if not offdiag:
+        return None
+    comp = max(offdiag, key=lambda c: abs(last[f"stage_strain_{c}"]))
+    gamma_end = last[f"stage_strain_{comp}"]
+    if not isinstance(gamma_end, float) or not abs(gamma_end) >= SHEAR_MIN_STRAIN:
+        return None
+    sign = 1.0 if gamma_end > 0 else -1.0
+    normal = comp[1] * 2
+    lo = plateau_from * abs(gamma_end)
+    win = [r for r in stage_rows if abs(r[f"stage_strain_{comp}"]) >= lo]
+    tau = [-sign * r[f"stress_{comp}"] for r in win]
+    sig_n = [r[f"stress_{normal}"] for r in win]
+    ratios = [t / s for t, s in zip(tau, sig_n, strict=True) if s > 0]
+    if not ratios:
+        return None
+    start = before[-1] if before else stage_rows[0]
+    n = len(win)
+    return {"stage": last.get("stage"), "stage_index": int(k_stage), "component": comp, "normal": normal,
+            "gamma_from": sign * lo, "gamma_to": gamma_end, "rows": n,
+            "mu": float(np.mean(ratios)), "mu_std": float(np.std(ratios)),
+            "tau": float(np.mean(tau)), "sigma_n": float(np.mean(sig_n)),
+            "p": float(np.mean([r["p"] for r in win])),
+            "packing_fraction": float(np.mean([r["packing_fraction"] for r in win])),
+            "packing_fraction_start": float(start["packing_fraction"]),
+            "coordination": float(np.mean([r["coordination"] for r in win]))}
+
+
+def _fmt_strain(strain: dict) -> str:
+    return ", ".join(f"{k} {v:+.4f}" for k, v in strain.items())
+
+
 def print_summary(result: RunResult, file=sys.stdout) -> None:
-    """The one-screen summary at the end of a run."""
+    """The one-screen summary at the end of a run. Every number has its unit: SI (the case's units), stresses
+    in Pa (2D: forces per unit thickness over lengths, so Pa as well), times in s, lengths in m; [–] marks a
+    dimensionless number ([–], as in docs/run-folder.md); counts are followed by what they count."""
     s = result.summary
     f = s.get("final", {})
-    t = s["timings"]
+    t = s.get("timings", {})
+    dim = s.get("dimension", "?")
+    thick = " (disks of unit thickness)" if dim == 2 else " (spheres)" if dim == 3 else ""
+    remaps = s.get("remaps", 0)
     lines = [
         f"cdsim {s['cdsim_version']}  {s['case']}  ->  {s['run_dir']}",
-        f"status: {s['status']} (exit {s['exit_code']})" + (f"  {s['message']}" if s["message"] else ""),
-        f"{s.get('n_particles', '?')} grains, {s.get('dimension', '?')}D, {s.get('steps', 0)} steps, "
-        f"t = {s.get('time', 0.0):.6g} s, {s.get('remaps', 0)} remaps, {s.get('rebuilds', 0)} neighbour rebuilds",
+        f"status: {s['status']} (exit code {s['exit_code']})" + (f"  {s['message']}" if s["message"] else ""),
+        f"{s.get('n_particles', '?')} grains, {dim}D{thick}, {s.get('steps', 0)} steps, "
+        f"t = {s.get('time', 0.0):.6g} s, {remaps} Lees-Edwards remap{'' if remaps == 1 else 's'}, "
+        f"{s.get('rebuilds', 0)} neighbour-list rebuilds",
         "stages:",
     ]
-    for r in s["stages"]:
-        strain = ", ".join(f"{k} {v:+.4f}" for k, v in r["strain"].items())
+    for r in s.get("stages", []):
         lines.append(f"  {r['index']} {r['name']:<14} {r['steps']:>8} steps  t {r['time']:.5g} s  "
-                     f"end: {r['end_reason']:<12} strain: {strain}")
+                     f"end: {r['end_reason']:<12} strain [–]: {_fmt_strain(r['strain'])}")
+    sp = None
+    with contextlib.suppress(Exception):  # the summary must never fail on a damaged log
+        sp = shear_plateau(result.out_dir)
+    if sp is not None:
+        c = sp["component"]
+        dphi = sp["packing_fraction"] - sp["packing_fraction_start"]
+        tau_def = f"{'-' if sp['gamma_to'] > 0 else '+'}sigma_{c}"
+        lines += [
+            f"shear plateau (stage '{sp['stage']}', the last {100 * (1 - PLATEAU_FROM):.0f} % of its strain: "
+            f"gamma_{c} {sp['gamma_from']:.3f} to {sp['gamma_to']:.3f} [–], mean of {sp['rows']} log rows):",
+            f"  mu* = tau / sigma_n = {sp['mu']:.3f} [–]   (standard deviation over the rows {sp['mu_std']:.3f} [–])",
+            f"  tau = {tau_def} = {sp['tau']:.5g} Pa,  sigma_n = sigma_{sp['normal']} = {sp['sigma_n']:.5g} Pa,  "
+            f"p = {sp['p']:.5g} Pa",
+            f"  packing fraction phi = {sp['packing_fraction']:.4f} [–], {sp['packing_fraction_start']:.4f} [–] at "
+            f"the stage start: {'dilated' if dphi < 0 else 'compacted'} by {abs(dphi):.4f} [–]",
+            f"  coordination {sp['coordination']:.3f} contacts per grain",
+        ]
     if "p" in f:
-        st = ", ".join(f"{k} {v:.5g}" for k, v in f["stress"].items())
+        st = ", ".join(f"{k} {v:.5g} Pa" for k, v in f["stress"].items())
         qp = f["q_over_p"]
-        lines.append(f"final: stress [{st}]  p {f['p']:.5g}  q/p {qp if qp is None else round(qp, 4)}")
-        lines.append(f"       packing fraction {f['packing_fraction']:.4f}  coordination {f['coordination']:.3f}  "
-                     f"contacts {f['n_contacts']}  max overlap {f['max_overlap']:.3g} m  "
-                     f"last iterations {f['iterations']}")
-    lines.append(f"time: JIT/cache {t['jit_s']:.2f} s, simulation {t['simulation_s']:.2f} s "
-                 f"({t['steps_per_s'] or 0:.1f} steps/s), total {t['total_s']:.2f} s")
+        lines.append(f"final (last step): stress [{st}]")
+        lines.append(f"  p {f['p']:.5g} Pa, q {f['q']:.5g} Pa, q/p {'n/a' if qp is None else f'{qp:.4f}'} [–]")
+        lines.append(f"  packing fraction {f['packing_fraction']:.4f} [–], coordination {f['coordination']:.3f} "
+                     f"contacts per grain ({f['n_contacts']} force-bearing contacts)")
+        lines.append(f"  max overlap {f['max_overlap']:.3g} m, {f['iterations']} solver iterations in the last step")
+    if t:
+        sps = t.get("steps_per_s")
+        sim = t.get("simulation_s")
+        tot = t.get("total_s")
+        parts = [f"JIT/cache {t.get('jit_s', 0.0):.2f} s"]
+        if sim is not None:
+            parts.append(f"simulation {sim:.2f} s ({sps or 0:.1f} steps/s)")
+        if tot is not None:
+            parts.append(f"total {tot:.2f} s")
+        lines.append("wall time: " + ", ".join(parts))
     print("\n".join(lines), file=file)

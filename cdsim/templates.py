@@ -6,7 +6,8 @@ from importlib import resources
 
 #: scene name -> (file, one-line description)
 TEMPLATES = {
-    "demo": ("demo.toml", "strain-controlled compression of a gas, then simple shear at constant volume"),
+    "demo": ("demo.toml", "256 disks compressed to 10 kPa (stress control), then sheared at constant sigma_yy "
+                          "to gamma = 1, past a Lees-Edwards remap: mu* ~ 0.27, dilation"),
     "iso-compression": ("iso_compression.toml", "isotropic compression of a gas to a pressure (stress control)"),
     "biaxial": ("biaxial.toml", "biaxial test: sigma_xx imposed, yy compressed at a strain rate"),
     "simple-shear": ("simple_shear.toml", "compression to p, then simple shear at constant normal stress"),

@@ -3,6 +3,10 @@
 ``cdsim warmup`` calls this once before a parallel batch, so that the workers load the cache instead of
 all compiling at once (and racing on the cache files). A run calls it before its first step so that the
 reported simulation time does not include compilation.
+
+It compiles what a run of that dimension uses, and nothing more (a scene pays only for what it uses): the
+solver's variants are chosen by argument types (cdsim/core/sweep.py, solve), so a 2D warmup compiles no 3D
+sweep, no reference sweep and, with threads = 1, no parallel kernel (tests/test_jit_scope.py).
 """
 
 from __future__ import annotations
@@ -12,9 +16,11 @@ import time
 import numpy as np
 
 
-def warmup(dim: int = 2) -> float:
+def warmup(dim: int = 2, threads: int = 1) -> float:
     """Run a few steps of a 3-grain case (disks or spheres) with stress and with strain control. Returns
-    seconds spent."""
+    seconds spent. threads: the run's solver.threads; > 1 also compiles the parallel paths the Stepper then
+    takes (strip ordering and the block-parallel sweep under strain control, the parallel 2D detection), 1
+    (the default) only the serial ones."""
     t0 = time.perf_counter()
     from cdsim.config import COMPONENTS, case_from_dict
     from cdsim.control import CellControl
@@ -30,6 +36,7 @@ def warmup(dim: int = 2) -> float:
                       "velocity_rms": 0.5},
         "contact": {"friction": 0.3, "restitution_normal": 0.5},
         "cell": {"h": np.eye(dim).tolist()},
+        "solver": {"threads": int(threads)},
         "stages": [{"until": {"steps": 3}, "control": stress}, {"until": {"steps": 3}, "control": strain}],
     }
     case = case_from_dict(base)
@@ -39,8 +46,8 @@ def warmup(dim: int = 2) -> float:
         stp.set_stage(CellControl.from_stage(stage, dim, st.cell_mass, 1e3), 1e-3)
         for _ in range(3):
             stp.step(st)
-    # the remap kernels
-    from cdsim.core.integrate import remap_pair_shifts, remap_reduced
+    # the remap kernels, and the pair-shift update of a wrapped particle (the 3 grains do not cross the cell)
+    from cdsim.core.integrate import remap_pair_shifts, remap_reduced, update_pair_shifts
 
     Ti = np.eye(dim, dtype=np.int64)
     wr = np.zeros((st.n, dim), np.int64)
@@ -48,4 +55,5 @@ def warmup(dim: int = 2) -> float:
     remap_reduced(s, Ti, wr)
     sh = st.pairs.shift.copy()
     remap_pair_shifts(st.pairs.n, st.pairs.pi, st.pairs.pj, sh, Ti, wr)
+    update_pair_shifts(st.pairs.n, st.pairs.pi, st.pairs.pj, sh, wr)
     return time.perf_counter() - t0

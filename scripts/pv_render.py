@@ -1,6 +1,6 @@
 """Render one snapshot of a cdsim run with ParaView (pvpython): grains, force chains, cell.
 
-    xvfb-run -a -s "-screen 0 1280x1024x24" pvpython scripts/pv_render.py RUN [--step K] [--out PNG]
+    xvfb-run -a -s "-screen 0 1280x1024x24 -noreset" pvpython scripts/pv_render.py RUN [--step K] [--out PNG]
 
 RUN is a run folder (its snapshots.xdmf is opened with ParaView's own reader, by default the one
 OpenDataFile picks, Xdmf3ReaderS in 5.11) or the .xdmf file itself. The picture:
@@ -12,7 +12,8 @@ OpenDataFile picks, Xdmf3ReaderS in 5.11) or the .xdmf file itself. The picture:
   a frame without contacts), then tubes whose radius is proportional to ``normal_force``
   (the largest force gets ``--chain-width`` times the mean grain radius); each contact is a short segment
   from a grain centre to its neighbour's periodic image, so chains stick out of the cell by at most a
-  grain, never cross it;
+  grain, never cross it; a legend in the lower left corner says which tube radius means which force
+  (``force_legend``: N/m in 2D, the force per unit thickness of the disks; N in 3D);
 - the cell: its edges (block 2) as thick black lines.
 
 3D runs (detected from the cell block: 8 corners instead of 4) are drawn in perspective from an oblique
@@ -34,6 +35,9 @@ import builtins
 import json
 import os
 import sys
+
+#: force unit of ``normal_force`` by dimension (2D: disks of unit thickness, force per unit thickness)
+FORCE_UNIT = {2: "N/m", 3: "N"}
 
 
 def parse_args(argv):
@@ -107,6 +111,26 @@ def array_range(proxy, where, name, comp=-1):
     fd = info.GetPointDataInformation() if where == "POINTS" else info.GetCellDataInformation()
     ai = fd.GetArrayInformation(name)
     return None if ai is None else ai.GetComponentRange(comp)
+
+
+def _num(x: float) -> str:
+    return format(float(x), ".3g")
+
+
+def force_legend(f_ref: float, rmax_tube: float, fn_mean: float, fn_max: float, chain_ref: float,
+                 chain_width: float, dim: int) -> list[str]:
+    """The force-chain legend: which tube radius means which normal force (SI; 2D forces per unit thickness).
+
+    The tube radius is ``rmax_tube * f_n / f_ref``, capped at ``rmax_tube`` (``chain_width`` mean radii) for
+    f_n >= f_ref = ``chain_ref`` x <f_n> (``chain_ref`` 0: f_ref is the largest force, no cap reached)."""
+    u = FORCE_UNIT[dim]
+    ref = f"{_num(chain_ref)} <f_n>" if chain_ref > 0 else "the largest f_n"
+    lines = [f"force chains: tube radius proportional to the normal force f_n [{u}]",
+             f"  f_n >= {_num(f_ref)} {u} ({ref}): radius {_num(chain_width)} <R> = {_num(rmax_tube)} m",
+             "  " + ",  ".join(f"f_n = {_num(f_ref * a)} {u}: {_num(rmax_tube * a)} m" for a in (0.5, 0.25)),
+             f"  <f_n> = {_num(fn_mean)} {u}, largest {_num(fn_max)} {u}"
+             + (" (per unit thickness)" if dim == 2 else "")]
+    return lines
 
 
 def main(argv):
@@ -194,7 +218,7 @@ def main(argv):
         lut.RescaleTransferFunction(0.0, vr[1])
     gd.SetScalarBarVisibility(view, True)
     bar = simple.GetScalarBar(lut, view)
-    bar.Title = "fluctuating speed [m/s]"
+    bar.Title = "fluctuating speed [m/s]"   # |v|, v = dr/dt - L r (the snapshot's velocity)
     bar.WindowLocation = "Any Location"
     bar.Orientation = "Vertical"
     bar.Position = [0.89, 0.25]
@@ -215,6 +239,7 @@ def main(argv):
     n_block = contacts.GetDataInformation().GetNumberOfCells()
     fr = array_range(thr, "CELLS", "normal_force", 0) if n_shown else None
     max_len = 0.0
+    legend = []
     if n_shown and fr is not None and fr[1] > 0:
         calc = simple.Calculator(Input=thr)
         calc.AttributeType = "Cell Data"
@@ -224,6 +249,12 @@ def main(argv):
         f_ref = fn_mean * args.chain_ref if args.chain_ref > 0 else fr[1]
         rmax_tube = chain_width * r_mean
         calc.Function = f"min(normal_force * {rmax_tube / f_ref!r}, {rmax_tube!r})"
+        legend = force_legend(f_ref, rmax_tube, fn_mean, fr[1], args.chain_ref, chain_width, 3 if three_d else 2)
+        ld = simple.Show(simple.Text(Text="\n".join(legend)), view)
+        ld.Color = [0, 0, 0]
+        ld.FontSize = 13
+        ld.Justification = "Left"
+        ld.WindowLocation = "Lower Left Corner"
         c2p = simple.CellDatatoPointData(Input=calc)
         up = simple.Transform(Input=simple.ExtractSurface(Input=c2p))  # Tube wants polydata
         up.Transform = "Transform"
@@ -257,7 +288,7 @@ def main(argv):
     cd.LineWidth = 2.0 if three_d else 3.0
     cd.RenderLinesAsTubes = 1
 
-    title = simple.Text(Text=f"{os.path.basename(run_dir)}  snapshot {k}  t = {t:.5g}  "
+    title = simple.Text(Text=f"{os.path.basename(run_dir)}  snapshot {k}  t = {t:.5g} s  "
                              f"{n_particles} grains, {n_shown} contacts")
     tdp = simple.Show(title, view)
     tdp.Color = [0, 0, 0]
@@ -291,7 +322,10 @@ def main(argv):
         # camera along -z, framing the grains (which stick out of the cell by at most a radius)
         cx, cy = 0.5 * (b[0] + b[1]), 0.5 * (b[2] + b[3])
         scale = 0.55 * builtins.max(b[3] - b[2], (b[1] - b[0]) * h / (0.86 * w))
-        cx += 0.06 * w / h * 2.0 * scale   # leave the right side to the colour bar
+        if legend:   # leave a band at the bottom to the force legend
+            scale /= 0.88
+            cy -= 0.12 * scale
+        cx += 0.06 * w / h * 2.0 * scale   # and the right side to the colour bar
         view.CameraFocalPoint = [cx, cy, 0.0]
         view.CameraPosition = [cx, cy, 10.0 * builtins.max(b[1] - b[0], b[3] - b[2])]
         view.CameraViewUp = [0.0, 1.0, 0.0]
@@ -312,6 +346,7 @@ def main(argv):
         "glyph_bounds": list(gb),
         "expected_glyph_bounds": expected,
         "normal_force_range": list(fr) if fr else None,
+        "force_legend": legend, "colour_bar": bar.Title,
     }
     print(f"pv_render: wrote {out} (snapshot {k}, t = {t:.6g}, {n_particles} grains, {n_shown} contacts)")
     if args.json:

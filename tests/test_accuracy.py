@@ -73,10 +73,10 @@ def test_crystal_order_tells_a_crystal_from_a_gas():
     for tilt in (0.0, 0.5):
         h = np.eye(3) * k * a
         h[0, 1] = tilt * k * a  # k a / 2 = 2 a: a lattice vector, the same crystal in a sheared cell
-        o = crystal_order({"h": h, "positions": x, "radius": r})
+        o = crystal_order({"h": h, "position": x, "radius": r})
         assert o["Q6"] == pytest.approx(0.5745, abs=1e-3)
         assert o["crystal_fraction"] == 1.0
         assert o["neighbours_mean"] == 12.0
     gas = np.random.default_rng(0).random((500, 3)) * 8.0
-    o = crystal_order({"h": np.eye(3) * 8.0, "positions": gas, "radius": np.full(500, 0.5)})
+    o = crystal_order({"h": np.eye(3) * 8.0, "position": gas, "radius": np.full(500, 0.5)})
     assert o["Q6"] < 0.05 and o["crystal_fraction"] < 0.01

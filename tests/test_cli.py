@@ -24,7 +24,7 @@ def test_version():
 def test_validate_ok_and_problems(tmp_path):
     r = runner.invoke(app, ["validate", str(ROOT / "configs" / "demo.toml")])
     assert r.exit_code == 0 and r.output.strip() == "ok"
-    bad = (ROOT / "configs" / "demo.toml").read_text().replace("friction = 0.3", "friction = -0.3\nfrction = 1")
+    bad = (ROOT / "configs" / "demo.toml").read_text().replace("friction = 0.5", "friction = -0.5\nfrction = 1")
     p = tmp_path / "bad.toml"
     p.write_text(bad)
     r = runner.invoke(app, ["validate", str(p)])
@@ -34,7 +34,7 @@ def test_validate_ok_and_problems(tmp_path):
 
 
 def test_validate_rejects_a_cell_too_narrow(tmp_path):
-    case = (ROOT / "configs" / "demo.toml").read_text().replace("count = 500", "count = 3")
+    case = (ROOT / "configs" / "demo.toml").read_text().replace("count = 256", "count = 3")
     p = tmp_path / "tiny.toml"
     p.write_text(case)
     r = runner.invoke(app, ["validate", str(p)])
@@ -50,32 +50,47 @@ def demo_run(tmp_path_factory):
 
 
 def test_demo_run_folder(demo_run):
+    """The demo (configs/demo.toml, 256 disks): stress-controlled compression to 10 kPa, then simple shear at
+    constant sigma_yy to gamma = 1 past one remap. Checks the controls and the granular physics it is there to
+    show: a stress ratio on its plateau and a dense packing that dilates."""
+    from cdsim.run import shear_plateau
+
     out = demo_run
     for f in ("case.toml", "log.csv", "snapshots.h5", "snapshots.xdmf", "checkpoint.h5", "summary.json"):
         assert (out / f).exists(), f
     log = pd.read_csv(out / "log.csv")
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["exit_code"] == 0 and summary["n_particles"] == 500
-    # the two stages ended by their strain conditions
-    assert [s["end_reason"] for s in summary["stages"]] == ["strain", "strain"]
+    assert summary["exit_code"] == 0 and summary["n_particles"] == 256
+    # the compression ended at equilibrium (not at its safety limit), the shear at its strain
+    assert [s["end_reason"] for s in summary["stages"]] == ["equilibrium", "strain"]
     comp = log[log["stage_index"] == 0]
-    assert comp["strain_xx"].iloc[-1] <= -0.138 and comp["strain_xx"].iloc[-1] > -0.145
+    assert comp["stress_xx"].iloc[-1] == pytest.approx(1e4, rel=5e-3)
+    assert comp["stress_yy"].iloc[-1] == pytest.approx(1e4, rel=5e-3)
+    phi0 = comp["packing_fraction"].iloc[-1]
+    assert phi0 > 0.805                                    # a dense packing (generated at 0.79)
     shear = log[log["stage_index"] == 1]
     assert shear["stage_strain_xy"].iloc[-1] >= 1.0
-    # isotropic compression at equal rates: strains equal, no shear; volumetric strain = det F - 1
-    assert comp["strain_yy"].iloc[-1] == pytest.approx(comp["strain_xx"].iloc[-1], rel=1e-12)
-    assert comp["volumetric_strain"].iloc[-1] == pytest.approx((1 + comp["strain_xx"].iloc[-1]) ** 2 - 1, rel=1e-12)
-    # constant-volume shear: the packing fraction stays put
-    assert shear["packing_fraction"].std() < 1e-9
-    # sheared grains resist: shear stress opposes the shear rate (compression positive => sigma_xy < 0)
-    assert shear["stress_xy"].iloc[len(shear) // 2:].mean() < 0
-    # rigid grains: overlaps stay tiny
-    assert log["max_overlap"].max() < 1e-3 * 2 * 1e-3
+    # constant normal stress, fixed length, one Lees-Edwards remap when the tilt passes 1/2 (gamma ~ 0.5)
+    assert shear["stress_yy"].mean() == pytest.approx(1e4, rel=0.01)
+    assert shear["h_xx"].std() < 1e-12 * shear["h_xx"].mean()
+    remaps = shear[shear["event"].fillna("").str.contains("remap")]
+    assert summary["remaps"] == 1 and len(remaps) == 1
+    assert 0.4 < remaps["stage_strain_xy"].iloc[0] < 0.6
+    # the plateau: sheared grains resist (compression positive => sigma_xy < 0, tau = -sigma_xy), the stress
+    # ratio of a 2D frictional packing (mu = 0.5) near 0.27 (docs/accuracy.md: 0.25-0.30), and dilation
+    sp = shear_plateau(out)
+    assert sp["component"] == "xy" and sp["normal"] == "yy" and sp["gamma_from"] == pytest.approx(0.5, abs=0.01)
+    late = shear[shear["stage_strain_xy"] >= 0.5]
+    assert sp["mu"] == pytest.approx((-late["stress_xy"] / late["stress_yy"]).mean(), rel=1e-12)
+    assert 0.2 < sp["mu"] < 0.36
+    assert sp["packing_fraction_start"] == phi0 and sp["packing_fraction"] < phi0 - 0.005
+    # rigid grains: overlaps stay tiny (the allowance is 1e-3 <d> at the default tolerance)
+    assert log["max_overlap"].max() < 2.5e-3 * 2e-3
     # time and steps consistent with dt
     assert np.allclose(np.diff(log["time"]) / np.diff(log["step"]), 2e-4)
     # the resolved case records every default
     case_text = (out / "case.toml").read_text()
-    assert "overlap_tolerance" in case_text and "max_iterations = 500" in case_text
+    assert "overlap_tolerance" in case_text and "max_iterations = 1000" in case_text
 
 
 def test_demo_snapshots_are_consistent_with_the_log(demo_run):
@@ -93,7 +108,7 @@ def test_demo_snapshots_are_consistent_with_the_log(demo_run):
         h = last["cell/h"][()]
     assert steps[0] == 0 and steps[-1] == log["step"].iloc[-1]
     assert len(set(times)) == len(steps)
-    assert pos.shape == (500, 3) and np.all(pos[:, 2] == 0)
+    assert pos.shape == (256, 3) and np.all(pos[:, 2] == 0)
     # packing fraction from the snapshot equals the logged one
     phi = np.pi * np.sum(radius ** 2) / abs(np.linalg.det(h))
     assert phi == pytest.approx(log["packing_fraction"].iloc[-1], rel=1e-12)
@@ -122,7 +137,7 @@ def test_demo_snapshots_read_by_meshio(demo_run):
     p = out / "_one_grid.xdmf"
     p.write_text(doc)
     m = meshio.read(p)
-    assert m.points.shape == (500, 3)
+    assert m.points.shape == (256, 3)
     assert "radius" in m.point_data and np.all(m.point_data["radius"] >= 0.8e-3)
     p.unlink()
 

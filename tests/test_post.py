@@ -321,7 +321,8 @@ def test_cli_plot_info_analyze_end_to_end(small_run):
     assert r.exit_code == 0, r.output
     info = json.loads(r.output)
     assert info["n_particles"] == 100 and info["status"] == "completed" and info["exit_code"] == 0
-    assert [s["end_reason"] for s in info["stages"]] == ["strain", "strain"]
+    # the demo's compression is stress-controlled to equilibrium, its shear ends at the strain
+    assert [s["end_reason"] for s in info["stages"]] == ["equilibrium", "strain"]
     r = runner.invoke(app, ["info", str(small_run)])
     assert r.exit_code == 0 and "100 grains" in r.output and "completed" in r.output
     r = runner.invoke(app, ["info", str(small_run / "checkpoint.h5"), "--json"])
@@ -374,7 +375,8 @@ def test_pv_render(small_run, tmp_path):
     frames = read_snapshots(small_run)
     k = max(range(len(frames)), key=lambda i: len(frames[i]["normal_force"]))
     png = tmp_path / "render.png"
-    cmd = ["xvfb-run", "-a", "-s", "-screen 0 1280x1024x24", "pvpython", str(REPO / "scripts" / "pv_render.py"),
+    cmd = ["xvfb-run", "-a", "-s", "-screen 0 1280x1024x24 -noreset", "pvpython",
+           str(REPO / "scripts" / "pv_render.py"),
            str(small_run), "--step", str(k), "--out", str(png), "--json", "--size", "640x560"]
     rep = _pv_render(cmd)
     fr = frames[k]
@@ -383,6 +385,12 @@ def test_pv_render(small_run, tmp_path):
     np.testing.assert_allclose(rep["glyph_bounds"][:4], rep["expected_glyph_bounds"], atol=1e-6 * fr["h"][0, 0])
     # contacts are short segments to the neighbour's image, never across the cell
     assert 0 < rep["max_contact_length"] <= 2 * fr["radius"].max() * (1 + 1e-6)
+    # units: the colour bar, and a force legend saying which tube radius is which force (N/m in 2D)
+    assert rep["colour_bar"].endswith("[m/s]")
+    legend = "\n".join(rep["force_legend"])
+    assert "[N/m]" in legend and "per unit thickness" in legend and " m\n" in legend
+    fmax = rep["normal_force_range"][1]
+    assert f"largest {format(fmax, '.3g')} N/m" in legend
     import matplotlib.image as mpimg
 
     img = mpimg.imread(png)
@@ -395,6 +403,7 @@ def test_pv_render(small_run, tmp_path):
     rep = _pv_render(cmd[:-7] + ["--step", "0", "--out", str(tmp_path / "r0.png"), "--json", "--reader", "XDMFReader",
                                  "--size", "200x200"])
     assert rep["contacts_in_block"] == 1 and rep["contacts_shown"] == 0 and rep["particles"] == 100
+    assert rep["force_legend"] == []                       # no chains drawn, no legend
 
 
 def _pv_render(cmd: list[str]) -> dict:
@@ -405,3 +414,76 @@ def _pv_render(cmd: list[str]) -> dict:
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     line = next(x for x in p.stdout.splitlines() if x.startswith("PV_RENDER "))
     return json.loads(line[len("PV_RENDER "):])
+
+
+# ----------------------------------------------------------------------------- stress ratio of the shear
+def test_stress_ratio_figure_draws_the_logs_mu_star(small_run, tmp_path):
+    """mu_star.png: mu* = tau / sigma_n (tau = -sigma_xy, sigma_n = sigma_yy) of the shear stage against its
+    shear strain and against time, drawn from log.csv; its plateau is the run summary's; every time axis of
+    every figure of cdsim plot says [s]."""
+    import pandas as pd
+
+    from cdsim import run as runmod
+    from cdsim.post.plots import PLATEAU_FROM, SHEAR_MIN_STRAIN, TIME_LABEL, plot_run, stress_ratio_figure
+
+    assert (SHEAR_MIN_STRAIN, PLATEAU_FROM) == (runmod.SHEAR_MIN_STRAIN, runmod.PLATEAU_FROM)
+    log = pd.read_csv(small_run / "log.csv")
+    shear = log[log.stage == "shear"]
+    start = log[log.step < shear.step.iloc[0]].iloc[-1]       # the compression's end: where the shear starts
+    assert start.stage == "compress"
+    gamma = np.r_[0.0, shear.stage_strain_xy]
+    mu = np.r_[-start.stress_xy / start.stress_yy, -shear.stress_xy / shear.stress_yy]
+    time = np.r_[start.time, shear.time]
+    fig, panels = stress_ratio_figure(read_log(small_run / "log.csv"))
+    a_g, a_t = fig.axes
+    for ax, x in ((a_g, gamma), (a_t, time)):
+        curves = [ln for ln in ax.lines if (ln.get_gid() or "").startswith("mu:")]
+        assert [ln.get_gid() for ln in curves] == ["mu:1"]          # the compression is no shear: one curve
+        np.testing.assert_allclose(curves[0].get_xdata(), x, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(curves[0].get_ydata(), mu, rtol=1e-12)
+        (plat,) = [ln for ln in ax.lines if ln.get_gid() == "plateau:1"]
+        assert np.ptp(plat.get_ydata()) == 0
+        assert plat.get_ydata()[0] == pytest.approx(runmod.shear_plateau(small_run)["mu"], rel=1e-12)
+        assert ax.get_ylabel().endswith("[–]")
+    assert a_g.get_xlabel().endswith("[–]") and a_t.get_xlabel() == TIME_LABEL == "t [s]"
+    assert panels[0]["lines"][0]["n_points"] == len(shear) + 1
+    assert mu[-1] > 0.05 and mu[0] < mu[-1]                     # it rises from the compressed state
+    # cdsim plot writes it, with the other figures; plot_data.csv has mu* on the shear rows only
+    m = plot_run(small_run, tmp_path / "plots")
+    assert (tmp_path / "plots" / "mu_star.png").stat().st_size > 10_000
+    assert m["figures"]["mu_star"]["panels"][1]["x"] == "t [s]"
+    for name, f in m["figures"].items():
+        if name != "overview":                                     # two panels: strain, then time
+            assert len(f["panels"]) == 2 and f["panels"][1]["x"] == "t [s]", name
+    data = pd.read_csv(tmp_path / "plots" / "plot_data.csv")
+    on = (data.stage_index == 1).to_numpy()
+    np.testing.assert_allclose(data.mu_star[on], mu[1:], rtol=1e-12)
+    np.testing.assert_allclose(data.shear_strain[on], gamma[1:], rtol=1e-12)
+    assert data.mu_star[~on].isna().all()
+
+
+def test_shear_stages_pick_the_sheared_component_and_its_normal_stress(tmp_path):
+    """3D, a negative shear in xz: gamma = -stage_strain_xz, tau = +sigma_xz, sigma_n = sigma_zz (not yy)."""
+    from cdsim.post.plots import shear_stages, stress_ratio_figure
+
+    cols = log_columns(3)
+    log = CsvLog(tmp_path / "log.csv", cols)
+    for r in range(12):
+        stage = 0 if r < 4 else 1
+        row = {c: 0.0 for c in cols}
+        row.update(step=r + 1, time=0.1 * (r + 1), stage=["press", "shear"][stage], stage_index=stage, event="")
+        row.update(stress_xx=5.0, stress_yy=5.0, stress_zz=10.0)
+        row["stage_strain_xy"] = 0.001 * (r + 1)                  # small: not the shear component
+        if stage == 1:
+            row["stage_strain_xz"] = -0.02 * (r - 3)
+            row["stress_xz"] = 3.0 if r > 5 else 1.0 * (r - 3)     # rises to its plateau tau = 3
+        log.write(row)
+    log.close()
+    rl = read_log(tmp_path / "log.csv")
+    (s,) = shear_stages(rl)
+    assert (s["name"], s["component"], s["normal"], s["sign"]) == ("shear", "xz", "zz", -1.0)
+    np.testing.assert_allclose(s["gamma"], np.r_[0.0, 0.02 * np.arange(1, 9)])
+    np.testing.assert_allclose(s["mu"], np.r_[0.0, 0.1, 0.2, [0.3] * 6])
+    assert s["plateau"] == pytest.approx(0.3) and s["gamma_end"] == pytest.approx(0.16)
+    fig, panels = stress_ratio_figure(rl)
+    assert panels[0]["lines"][0]["label"].startswith("stage 'shear': τ = +σ_xz, σ_n = σ_zz")

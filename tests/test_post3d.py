@@ -89,6 +89,11 @@ def frame_kwargs(*, step, pos, radius, h, pairs=(), shifts=None, force=None, tan
                 mass=1000.0 * 4.0 / 3.0 * np.pi * np.asarray(radius, float) ** 3, hdot=np.zeros((3, 3)))
 
 
+
+def as_read_frame(kw: dict) -> dict:
+    """frame_kwargs as read_frame gives it: the file's names position / id for the writer's positions / ids."""
+    return {{"positions": "position", "ids": "id"}.get(k, k): v for k, v in kw.items()}
+
 def simple_cubic(m: int = 4, R: float = 1.0):
     """m^3 spheres of radius R on a simple cubic lattice of spacing 2R (each touches its 6 neighbours, through
     the boundary too) plus one sphere of radius 0.3 R in the hole at (2R, 2R, 2R), touching nothing."""
@@ -219,7 +224,8 @@ def test_simple_cubic_lattice_z6_isotropic_fabric_and_stress(tmp_path):
 def test_chain_along_z_uniaxial_fabric_and_q_is_sqrt_3_j2(tmp_path):
     k, R, f = 6, 1.0, 2.0
     pos, radius, h, pairs, shifts = z_chain(k, R)
-    frame = frame_kwargs(step=0, pos=pos, radius=radius, h=h, pairs=pairs, shifts=shifts, force=np.full(k, f))
+    frame = as_read_frame(frame_kwargs(step=0, pos=pos, radius=radius, h=h, pairs=pairs, shifts=shifts,
+                                       force=np.full(k, f)))
     frame.update(index=0, dim=3)
     res = analyze_frame(frame)
     fab = res["fabric"]
@@ -276,7 +282,7 @@ def test_velocity_slice_of_a_tilted_3d_cell(tmp_path):
     pos, radius, pairs, shifts = random_spheres(rng, n, h)
     pos[:5] += np.array([1, -1, 2])[None, :] @ h.T * 1.0        # a few centres outside the cell: wrapped
     vel = rng.normal(size=(n, 3))
-    frame = frame_kwargs(step=0, pos=pos, radius=radius, h=h, pairs=pairs, shifts=shifts, vel=vel)
+    frame = as_read_frame(frame_kwargs(step=0, pos=pos, radius=radius, h=h, pairs=pairs, shifts=shifts, vel=vel))
     vm = velocity_map(frame)
     z0 = 3.0
     s = np.linalg.solve(h, pos.T).T
@@ -377,7 +383,7 @@ def test_info_on_a_3d_checkpoint_rebuilds_the_stress(tmp_path):
     tang = (P[:, 1:2] * t1 + P[:, 2:3] * np.cross(nrm, t1)) / dt
     frame = frame_kwargs(step=7, pos=pos, radius=radius, h=h, pairs=pairs, shifts=shifts, force=P[:, 0] / dt,
                          tangential=tang)
-    st = analyze_frame({**frame, "index": 0, "dim": 3})["stress"]
+    st = analyze_frame({**as_read_frame(frame), "index": 0, "dim": 3})["stress"]
     assert fin["p"] == pytest.approx(st["p"], rel=1e-12) and fin["q"] == pytest.approx(st["q"], rel=1e-12)
     total = np.array(st["total"])
     for key, (a, b) in {"xx": (0, 0), "yy": (1, 1), "zz": (2, 2), "xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}.items():
@@ -395,7 +401,8 @@ def _pv_available() -> bool:
 @pytest.mark.skipif(not _pv_available(), reason="pvpython or xvfb-run not installed")
 def test_pv_render_3d(run3d, tmp_path):
     png = tmp_path / "render3d.png"
-    cmd = ["xvfb-run", "-a", "-s", "-screen 0 1280x1024x24", "pvpython", str(REPO / "scripts" / "pv_render.py"),
+    cmd = ["xvfb-run", "-a", "-s", "-screen 0 1280x1024x24 -noreset", "pvpython",
+           str(REPO / "scripts" / "pv_render.py"),
            str(run3d), "--out", str(png), "--json", "--size", "640x560"]
     for _attempt in range(3):   # xvfb-run -a can race with another X server starting at the same time
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env={**os.environ, "DISPLAY": ""})

@@ -39,6 +39,8 @@ ARRAY_KEYS = (
     "h",
 )
 INT_KEYS = ("ids", "particle_i", "particle_j")
+#: SnapshotWriter.write argument -> the key read_snapshots / read_frame give it (the frame file's dataset name)
+READ_KEY = {"positions": "position", "ids": "id"}
 
 
 def random_frame(
@@ -92,11 +94,13 @@ def write_series(run_dir: Path, dim: int, ncs, seed: int = 0, n: int = 50, steps
 
 def assert_frame_equal(got: dict, want: dict) -> None:
     assert (got["step"], got["time"], got["stage"]) == (want["step"], want["time"], want["stage"])
+    assert not set(READ_KEY) & set(got), "read keys are the file's names, not the writer's arguments"
     for key in ARRAY_KEYS:
         expected = np.asarray(want[key])
-        assert got[key].shape == expected.shape, key
-        assert got[key].dtype == (np.int64 if key in INT_KEYS else np.float64), key
-        np.testing.assert_array_equal(got[key], expected, err_msg=key)
+        value = got[READ_KEY.get(key, key)]
+        assert value.shape == expected.shape, key
+        assert value.dtype == (np.int64 if key in INT_KEYS else np.float64), key
+        np.testing.assert_array_equal(value, expected, err_msg=key)
 
 
 def pad3(a: np.ndarray) -> np.ndarray:
@@ -527,7 +531,7 @@ def test_shapes_2d_3d(tmp_path, dim):
     (got,) = read_snapshots(tmp_path)
     rot = (n,) if dim == 2 else (n, 3)
     tan = (nc,) if dim == 2 else (nc, 3)
-    assert got["positions"].shape == (n, dim) and got["velocity"].shape == (n, dim)
+    assert got["position"].shape == (n, dim) and got["velocity"].shape == (n, dim)
     assert got["angular_velocity"].shape == rot and got["tangential_force"].shape == tan
     assert got["contact_a"].shape == got["contact_b"].shape == (nc, dim) and got["h"].shape == (dim, dim)
     assert_frame_equal(got, w_in)
@@ -624,6 +628,6 @@ def test_3d_frame_round_trip_through_read_frame(tmp_path):
         got = read_frame(tmp_path / "snapshots.d" / f"frame_{k:06d}.h5", 3)
         assert_frame_equal(got, want)
         nc = len(want["normal_force"])
-        assert got["positions"].shape == got["velocity"].shape == got["angular_velocity"].shape == (50, 3)
+        assert got["position"].shape == got["velocity"].shape == got["angular_velocity"].shape == (50, 3)
         assert got["tangential_force"].shape == got["normal"].shape == (nc, 3)
         assert got["contact_a"].shape == (nc, 3) and got["h"].shape == (3, 3)

@@ -16,12 +16,24 @@ to the cell (one more body of the sweep). tangential = False (mu = 0 scenes) ski
 Mutates C.P, v, w, cell.hdot, cell.hdot_raw. Returns (sum of squared impulse changes, largest squared change,
 sum of P_n, number of contacts with P_n > 0). The projections are branch-free min/max: measured 2x faster
 than if/else where half the contacts open (unpredictable branches).
+
+Compile scope (a scene pays only for what it uses): solve selects its variant by argument TYPES that numba
+resolves when it compiles, never by run-time values: the kernel by the dimension tag's length (specialised, an
+overload) or by reference None / not None (sweep_with), the parallel block sweep by bstart None / not None,
+symmetric sweeps by symmetric None / not None (numba prunes `is None` branches on arguments before typing).
+So the compiled 2D serial solve holds sweep_2d alone, and every variant is one more cached signature of the
+same functions (tests/test_jit_scope.py). Run-time alternatives do not do this: a run-time int or bool
+compiles every branch, numba.literally still types every branch on a cold cache, and a jitted function passed
+as an argument makes the caller miss the on-disk cache in every new process (numba 0.68).
 """
 
 import math
 
 import numba
 import numpy as np
+from numba.core import types
+from numba.core.errors import TypingError
+from numba.extending import overload
 
 from cdsim.core import cellbody, jit, pjit
 from cdsim.core.contact import local_solve, normal_update, sweep_reference
@@ -192,15 +204,45 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
     return dsq, dmax, sum_pn, n_pos
 
 
+def specialised(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+    """One sweep with the d-specialised kernel of the dimension tag dim (sweep_2d for a pair, sweep_3d for a
+    triple), chosen when numba types the call (the overload below): a 2D kernel contains no 3D sweep. Callable
+    from jitted code only."""
+    raise NotImplementedError("sweep.specialised is for jitted callers")
+
+
+@overload(specialised, jit_options={"nogil": True, "fastmath": False, "error_model": "numpy"}, prefer_literal=True)
+def _specialised_for(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+    d = dim.count if isinstance(dim, types.UniTuple) else None
+    if d == 2:
+        def impl_2d(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+            return sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
+        return impl_2d
+    if d == 3:
+        def impl_3d(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+            return sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
+        return impl_3d
+    raise TypingError(f"sweep.specialised: the dimension tag must be a pair or a triple, not {dim}")
+
+
+@jit
+def sweep_with(dim, reference, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+    """One sweep, the kernel chosen by the TYPES of the arguments, so that a compiled caller contains only the
+    kernel it runs: reference None the d-specialised sweep of dim (specialised), anything else (True) the
+    generic reference sweep contact.sweep_reference. numba prunes the `is None` branch before typing."""
+    if reference is None:
+        return specialised(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
+    return sweep_reference(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
+
+
 @jit
 def sweep(kernel, dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
-    """One sweep with the kernel of this scene: 0 the reference sweep, 2 / 3 the d-specialised ones.
-    dim: a tuple of length d (contact.narrow_phase)."""
-    if kernel == 2:
-        return sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
-    if kernel == 3:
-        return sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
-    return sweep_reference(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
+    """One sweep with a kernel chosen at run time (scripts and benchmarks; the solver selects by type,
+    sweep_with): 0 the reference sweep, otherwise (2 / 3: phases.SWEEP_KERNEL) the d-specialised one of dim.
+    dim: a tuple of length d (contact.narrow_phase). Compiles both kernels, of this dimension only."""
+    if kernel == 0:
+        return sweep_reference(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
+    return specialised(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
 
 
 @jit
@@ -215,19 +257,20 @@ def criterion(dsq, dmax, sum_pn, n_pos, use_max):
 
 
 @pjit
-def sweep_blocks(kernel, dim, bstart, nblocks, part, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
+def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
     """One block-parallel sweep: the strip blocks of strip_blocks swept concurrently (prange), then the
     interface contacts serially; an exact Gauss-Seidel sweep over perm. Its own parallel kernel, so that the
-    serial solve is not compiled with parallel=True (measured 0-12 % per sweep and a longer cold JIT)."""
+    serial solve is not compiled with parallel=True (measured 0-12 % per sweep and a longer cold JIT), and
+    compiled only by a solve that is given blocks (solve). reference: as in sweep_with."""
     for b in numba.prange(nblocks):
-        r0, r1, r2, r3 = sweep(kernel, dim, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I, cell, mu,
-                               relax, tangential)
+        r0, r1, r2, r3 = sweep_with(dim, reference, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I, cell,
+                                    mu, relax, tangential)
         part[b, 0] = r0
         part[b, 1] = r1
         part[b, 2] = r2
         part[b, 3] = r3
-    dsq, dmax, sum_pn, n_pos = sweep(kernel, dim, bstart[nblocks], bstart[nblocks + 1], 1, perm, C, v, w, inv_m,
-                                     inv_I, cell, mu, relax, tangential)
+    dsq, dmax, sum_pn, n_pos = sweep_with(dim, reference, bstart[nblocks], bstart[nblocks + 1], 1, perm, C, v, w,
+                                          inv_m, inv_I, cell, mu, relax, tangential)
     for b in range(nblocks):  # fixed order: deterministic
         dsq += part[b, 0]
         dmax = max(dmax, part[b, 1])
@@ -237,15 +280,21 @@ def sweep_blocks(kernel, dim, bstart, nblocks, part, perm, C, v, w, inv_m, inv_I
 
 
 @jit
-def solve(n, kernel, dim, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu, relax, tangential,
-          tol, min_it, max_it, use_max):
+def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu, relax,
+          tangential, tol, min_it, max_it, use_max):
     """Nonlinear Gauss-Seidel to convergence: mutates C.P, v, w, cell.hdot, cell.hdot_raw.
 
-    Order: perm (empty: the contact order), alternately forward and backward when symmetric (symmetric
-    Gauss-Seidel). nblocks > 1: the strip blocks of strip_blocks (bstart (nblocks + 2,)) are swept
-    concurrently, then the interface contacts serially: every sweep is still an exact Gauss-Seidel sweep, so
-    the iterates equal the serial ones over perm bit for bit, for any thread count (the cell must not be a
-    body of the sweep then: the blocks would share it). part (nblocks, 4) is work space.
+    The variant is chosen by the TYPES of three arguments, which numba resolves when it compiles solve (dead
+    branches on `is None` are pruned before typing): a compiled solve contains only the sweeps it runs, and
+    each signature is cached on disk like any other (cdsim/warmup.py compiles those a run uses).
+      reference  None: the d-specialised sweep of dim (sweep_2d / sweep_3d); True: contact.sweep_reference
+      symmetric  None: forward sweeps in the order perm (empty: the contact order); True: alternately
+                 forward and backward (symmetric Gauss-Seidel)
+      bstart     None: serial; an int64 array (nblocks + 2,) of strip_blocks: the strip blocks are swept
+                 concurrently, then the interface contacts serially (sweep_blocks, forward only): every sweep
+                 is still an exact Gauss-Seidel sweep, so the iterates equal the serial ones over perm bit for
+                 bit, for any thread count (the cell must not be a body of the sweep then: the blocks would
+                 share it). part (nblocks, 4) is work space; nblocks and part are unused when bstart is None.
     Stops after at least min_it sweeps when criterion(...) < tol. Returns (iterations, converged, criterion).
     """
     it = 0
@@ -254,15 +303,20 @@ def solve(n, kernel, dim, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m
     if n == 0:
         return 0, True, 0.0
     while it < max_it:
-        if nblocks > 1:
-            dsq, dmax, sum_pn, n_pos = sweep_blocks(kernel, dim, bstart, nblocks, part, perm, C, v, w, inv_m, inv_I,
-                                                    cell, mu, relax, tangential)
-        elif symmetric and it % 2 == 1:
-            dsq, dmax, sum_pn, n_pos = sweep(kernel, dim, n - 1, -1, -1, perm, C, v, w, inv_m, inv_I, cell, mu, relax,
-                                             tangential)
+        if bstart is not None:
+            dsq, dmax, sum_pn, n_pos = sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m,
+                                                    inv_I, cell, mu, relax, tangential)
+        elif symmetric is None:
+            dsq, dmax, sum_pn, n_pos = sweep_with(dim, reference, 0, n, 1, perm, C, v, w, inv_m, inv_I, cell, mu,
+                                                  relax, tangential)
         else:
-            dsq, dmax, sum_pn, n_pos = sweep(kernel, dim, 0, n, 1, perm, C, v, w, inv_m, inv_I, cell, mu, relax,
-                                             tangential)
+            # one call site, so one compiled sweep for both directions (q0, q1, dq typed int64)
+            if it % 2 == 1:
+                q0, q1, dq = n - 1, -1, -1
+            else:
+                q0, q1, dq = 0, n, 1
+            dsq, dmax, sum_pn, n_pos = sweep_with(dim, reference, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell,
+                                                  mu, relax, tangential)
         it += 1
         crit = criterion(dsq, dmax, sum_pn, n_pos, use_max)
         if it >= min_it and crit < tol:

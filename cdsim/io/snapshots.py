@@ -97,7 +97,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-__all__ = ["SnapshotWriter", "read_snapshots", "FORMAT_VERSION"]
+__all__ = ["SnapshotWriter", "read_snapshots", "read_frame", "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 MASTER_NAME = "snapshots.h5"
@@ -775,12 +775,10 @@ def _read_master(path: Path) -> dict:
 def read_snapshots(run_dir: str | Path) -> list[dict]:
     """All frames of a run folder's series, in order, as listed by ``snapshots.h5``.
 
-    Returns one dict per frame with ``step`` (int), ``time`` (float), ``stage`` (int) and the
-    arrays as given to ``SnapshotWriter.write`` (same keys and shapes, float64/int64):
-    ``positions`` (N, d), ``radius`` (N,), ``velocity`` (N, d), ``angular_velocity`` (N,) in 2D
-    (the z component, whatever shape was given) or (N, 3) in 3D, ``ids`` (N,), ``contact_a``,
-    ``contact_b`` (nc, d), ``normal_force`` (nc,), ``tangential_force`` (nc,) in 2D or (nc, 3) in 3D,
-    ``particle_i``, ``particle_j`` (nc,), ``h`` (d, d); ``mass``, ``hdot`` when written; 3D: ``normal`` (nc, 3).
+    Returns one dict per frame (see :func:`read_frame` for the keys). The keys are the frame file's own
+    dataset names (``position``, ``id``, ...; the module docstring), not the argument names of
+    ``SnapshotWriter.write`` (``positions``, ``ids``). Reads every frame into memory: for long series,
+    read the frames one by one with :func:`read_frame` (``cdsim.post.runfolder.RunFolder.frame``).
     """
     run_dir = Path(run_dir)
     listed = _read_master(run_dir / MASTER_NAME)
@@ -788,8 +786,23 @@ def read_snapshots(run_dir: str | Path) -> list[dict]:
 
 
 def read_frame(path: str | Path, dim: int) -> dict:
-    """One frame file as :func:`read_snapshots` gives it (with ``mass`` and ``hdot`` when the file has them,
-    and in 3D the contacts' unit ``normal`` (nc, 3))."""
+    """One frame file ``snapshots.d/frame_<k>.h5`` of a ``dim``-dimensional series, as a dict.
+
+    Keys are the names of the frame file (module docstring), float64 / int64 arrays:
+
+    - ``step`` (int), ``time`` (float), ``stage`` (int): the root attributes;
+    - ``/particles``: ``position`` (N, d), ``radius`` (N,), ``velocity`` (N, d), ``angular_velocity``
+      ((N,) in 2D: the z component; (N, 3) in 3D), ``id`` (N,), and ``mass`` (N,) when the file has it;
+      the padding z = 0 of the 2D vectors is dropped;
+    - ``/contacts``: ``normal_force`` (nc,), ``tangential_force`` ((nc,) in 2D, (nc, 3) in 3D),
+      ``particle_i``, ``particle_j`` (nc,) ids, and in 3D ``normal`` (nc, 3); the interleaved end points
+      ``/contacts/points`` (2 nc, 3) come split as ``contact_a`` = rows 0, 2, 4, ... (centre of i) and
+      ``contact_b`` = rows 1, 3, 5, ... (centre of j's periodic image), both (nc, d);
+    - ``/cell``: ``h`` (d, d) (columns = basis vectors), and ``hdot`` (d, d) when the file has it.
+
+    The cell's corners and edges (``/cell/points``, ``/cell/connectivity``) and the topology arrays are
+    not returned: they follow from ``h`` and the counts.
+    """
     d = dim
     with h5py.File(path, "r") as f:
         p, c = f["particles"], f["contacts"]
@@ -799,11 +812,11 @@ def read_frame(path: str | Path, dim: int) -> dict:
             "step": int(f.attrs["step"]),
             "time": float(f.attrs["time"]),
             "stage": int(f.attrs["stage"]),
-            "positions": p["position"][()][:, :d].copy(),
+            "position": p["position"][()][:, :d].copy(),
             "radius": p["radius"][()],
             "velocity": p["velocity"][()][:, :d].copy(),
             "angular_velocity": omega[:, 2].copy() if d == 2 else omega,
-            "ids": p["id"][()],
+            "id": p["id"][()],
             "contact_a": points[0::2, :d].copy(),
             "contact_b": points[1::2, :d].copy(),
             "normal_force": c["normal_force"][()],

@@ -113,8 +113,8 @@ def frame_contacts(frame: dict) -> dict:
     l = cb - ca
     ln = np.linalg.norm(l, axis=1)
     n = l / np.where(ln > 0, ln, 1.0)[:, None]
-    i = ids_to_index(frame["ids"], pi[keep])
-    j = ids_to_index(frame["ids"], np.asarray(frame["particle_j"])[keep])
+    i = ids_to_index(frame["id"], pi[keep])
+    j = ids_to_index(frame["id"], np.asarray(frame["particle_j"])[keep])
     return {"i": i, "j": j, "branch": l, "length": ln, "normal": n, "fn": fn[keep], "ft": ft}
 
 
@@ -307,7 +307,7 @@ def velocity_map(frame: dict) -> dict:
         return velocity_slice_3d(frame)
     if h.shape != (2, 2):
         raise ValueError("the velocity map needs a 2D or 3D cell")
-    r0 = wrap_positions(frame["positions"], h)
+    r0 = wrap_positions(frame["position"], h)
     v = np.asarray(frame["velocity"], dtype=float)
     n = len(r0)
     rows = {k: [] for k in ("image_1", "image_2", "id", "x", "y", "vx", "vy", "speed", "radius")}
@@ -316,7 +316,7 @@ def velocity_map(frame: dict) -> dict:
             r = r0 + m * h[:, 0] + k * h[:, 1]          # shift by the cell's COLUMN vectors
             rows["image_1"].append(np.full(n, m))
             rows["image_2"].append(np.full(n, k))
-            rows["id"].append(np.asarray(frame["ids"]))
+            rows["id"].append(np.asarray(frame["id"]))
             rows["x"].append(r[:, 0])
             rows["y"].append(r[:, 1])
             rows["vx"].append(v[:, 0])
@@ -336,13 +336,13 @@ def velocity_slice_3d(frame: dict) -> dict:
     if h.shape != (3, 3) or h[2, 0] != 0.0 or h[2, 1] != 0.0 or h[1, 0] != 0.0:
         raise ValueError("the 3D velocity slice needs an upper-triangular 3x3 cell matrix")
     z0 = 0.5 * h[2, 2]
-    r0 = wrap_positions(frame["positions"], h)
+    r0 = wrap_positions(frame["position"], h)
     rad = np.asarray(frame["radius"], dtype=float)
     dz = r0[:, 2] - z0
     cut = np.abs(dz) < rad
     r0, rad, dz = r0[cut], rad[cut], dz[cut]
     v = np.asarray(frame["velocity"], dtype=float)[cut]
-    ids = np.asarray(frame["ids"])[cut]
+    ids = np.asarray(frame["id"])[cut]
     n = len(r0)
     keys = ("image_1", "image_2", "id", "x", "y", "z", "vx", "vy", "vz", "speed", "radius", "section_radius")
     rows = {k: [] for k in keys}
@@ -535,10 +535,10 @@ def analyze_run(run: str | Path | RunFolder, snapshot: int = -1, out_dir: str | 
                             f"a = (5/2)(F1 - F3) = {fab['anisotropy']!r}")
     files.append(p)
     N = len(frame["radius"])
-    wr = wrap_positions(frame["positions"], np.asarray(frame["h"]))
+    wr = wrap_positions(frame["position"], np.asarray(frame["h"]))
     p = Path(f"{prefix}_particles.csv")
     xyz = "xyz"[: frame["dim"]]
-    _write_csv(p, {"id": frame["ids"], **{a: wr[:, k] for k, a in enumerate(xyz)}, "radius": frame["radius"],
+    _write_csv(p, {"id": frame["id"], **{a: wr[:, k] for k, a in enumerate(xyz)}, "radius": frame["radius"],
                    **{f"v{a}": frame["velocity"][:, k] for k, a in enumerate(xyz)},
                    "contacts": coord["contacts_per_particle"], "rattler": coord["rattler_mask"]},
                f"centres wrapped into the cell; contacts = force-bearing contacts; {coord['rattler_rule']}")

@@ -34,7 +34,7 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["RunFolder", "RunLog", "NotARunError", "read_log", "run_info", "format_info", "json_clean"]
+__all__ = ["RunFolder", "RunLog", "NotARunError", "read_log", "run_info", "format_info", "json_clean", "column_unit"]
 
 # Columns of log.csv that are text, not numbers (everything else is parsed as float).
 TEXT_COLUMNS = ("stage", "event")
@@ -43,6 +43,27 @@ _FRAME_RE = re.compile(r"^frame_(\d{6,})\.h5$")
 
 class NotARunError(ValueError):
     """The path is neither a cdsim run folder nor a cdsim checkpoint."""
+
+
+#: log.csv columns with an energy (per unit thickness in 2D): J/m in 2D, J in 3D
+ENERGY_COLUMNS = ("kinetic_energy", "translational_energy", "cell_kinetic_energy", "work_stress", "work_strain",
+                  "dissipation_friction", "dissipation_inelastic", "dissipation_cell")
+
+
+def column_unit(name: str, dim: int = 2) -> str:
+    """The SI unit of a log.csv column (the table of docs/run-folder.md); "–" for a dimensionless quantity,
+    a count or a flag. 2D quantities are per unit thickness: energies in J/m (3D: J)."""
+    if name in ENERGY_COLUMNS:
+        return "J/m" if dim == 2 else "J"
+    if name in ("time", "wall_time"):
+        return "s"
+    if name in ("p", "q") or name.startswith("stress_"):
+        return "Pa"
+    if name == "max_overlap" or name.startswith("h_"):
+        return "m"
+    if name.startswith("strain_rate_"):
+        return "1/s"
+    return "–"
 
 
 @dataclass
@@ -323,8 +344,8 @@ class RunFolder:
     def frame(self, k: int = -1) -> dict:
         """Snapshot ``k`` (0-based; negative counts from the end, -1 = last) as read_snapshots gives it.
 
-        Keys: index, step, time, stage, dim, positions (N, d), radius, velocity (N, d), angular_velocity,
-        ids, contact_a, contact_b (nc, d), normal_force, tangential_force, particle_i, particle_j, h (d, d), and
+        Keys: index, step, time, stage, dim, position (N, d), radius, velocity (N, d), angular_velocity,
+        id, contact_a, contact_b (nc, d), normal_force, tangential_force, particle_i, particle_j, h (d, d), and
         mass, hdot when the frame has them (cdsim.io.snapshots.read_frame).
         """
         table = self.frame_table()
@@ -535,7 +556,38 @@ def run_info(path: str | os.PathLike) -> dict:
                       for i, n in enumerate(names[: k + 1])]
             info["final"] = {"h": ck.get("h"), **(ck.get("state") or {})}
         info["stages"] = stages
+    info["resume"] = _resume_hint(rf, info, ck, len(names))
     return info
+
+
+def _resume_hint(rf: RunFolder, info: dict, ck: dict | None, n_stages: int) -> str | None:
+    """How to go on with an unfinished run (None for a finished one or a lone checkpoint)."""
+    if rf.is_checkpoint_only:
+        return None
+    import shlex
+
+    run = shlex.quote(str(rf.path))
+    case = shlex.quote(str(rf.path / "case.toml"))
+    status = info.get("status") or ""
+    left = ck is not None and ck.get("stage") is not None and int(ck["stage"]) < n_stages
+    how = f"`cdsim resume {run}` (or `cdsim run {case} -o {run} --resume`)"
+    at = f"checkpoint.h5, step {ck.get('step')}" if ck else ""
+    if status == "completed":
+        return None
+    if status == "failed":
+        return (f"the run failed: {how} would restart from the last good state ({at}) and, the run being "
+                "deterministic, fail at the same step; change the case (a smaller dt, more solver.max_iterations) "
+                f"and run it again with --overwrite") if ck else None
+    if not rf.has("checkpoint.h5"):
+        return f"no checkpoint.h5 to continue from: `cdsim run {case} -o {run} --resume` starts the run again"
+    if not left:
+        return None
+    if status == "limit_reached":
+        # `run --resume` leaves a run that stopped at a limit with on_limit = "stop" as it is (run_or_resume)
+        return f"to run the stages that were not run: `cdsim resume {run}`, from {at}"
+    if status.startswith("running?"):
+        return f"if it is no longer running (killed), continue it with {how}, from {at}"
+    return f"to continue it: {how}, from {at}"
 
 
 def _g(v, fmt=".5g") -> str:
@@ -546,16 +598,28 @@ def _g(v, fmt=".5g") -> str:
     return str(v)
 
 
+#: units of the case values that ``cdsim info`` shows (SI, as the case): until and control keys
+_CASE_UNITS = {"time": "s", "max_time": "s", "stress": "Pa", "strain_rate": "1/s"}
+
+
+def _u(v, unit: str, fmt: str = ".5g") -> str:
+    """A value and its unit ("-" when unknown)."""
+    text = _g(v, fmt)
+    return text if text == "-" or not unit else f"{text} {unit}"
+
+
 def format_info(info: dict) -> str:
+    """The text of ``cdsim info``: every number with its unit (SI; 2D quantities per unit thickness)."""
     lines = [f"{info['kind']}: {info['path']}"]
     c = info["case"]
     lines.append(f"case: {info['dimension']}D, {_g(info.get('n_particles'))} grains"
                  + (f" (case count {c['count']})" if c.get("count") and c["count"] != info.get("n_particles") else "")
-                 + f", friction {_g(c.get('friction'))}, dt {_g(c.get('dt'))}, seed {_g(c.get('seed'))}"
+                 + f", friction {_g(c.get('friction'))}, dt {_u(c.get('dt'), 's')}, seed {_g(c.get('seed'))}"
                  + (f", from {c['from']}" if c.get("from") else ""))
     for s in c.get("stages", []):
-        ctl = ", ".join(f"{k} {'/'.join(f'{a}={b}' for a, b in v.items())}" for k, v in s["control"].items())
-        until = ", ".join(f"{k}={v}" for k, v in s["until"].items()
+        ctl = ", ".join(f"{k} " + "/".join(f"{a}={_u(b, _CASE_UNITS.get(a, ''))}" for a, b in v.items())
+                        for k, v in s["control"].items())
+        until = ", ".join(f"{k}={_u(v, _CASE_UNITS.get(k, ''))}" for k, v in s["until"].items()
                           if k not in ("stress_tolerance", "kinetic_tolerance", "hold_steps") and v is not False)
         lines.append(f"  stage {s['name']}: until {until}; control {ctl}")
     st = info.get("status")
@@ -566,29 +630,32 @@ def format_info(info: dict) -> str:
         lines.append(f"  files last updated {info['seconds_since_update']:.0f} s ago")
     for e in info.get("events", []):
         lines.append(f"  event: {e}")
-    lines.append(f"steps {_g(info.get('steps'))}, time {_g(info.get('time'))}")
+    lines.append(f"steps {_g(info.get('steps'))}, time {_u(info.get('time'), 's')}")
     lines.append(f"stages reached: {len(info.get('stages', []))} of {len(info['case_stages'])}")
     for s in info.get("stages", []):
         strain = ", ".join(f"{k} {v:+.4f}" for k, v in (s.get("strain") or {}).items() if v is not None)
         steps = (f"{s['steps']} steps" if s.get("steps") is not None
                  else f"to step {s['last_step']}" if s.get("last_step") is not None else "")
-        lines.append(f"  {s['index']} {s['name']:<14} {steps:<16} end: {s.get('end_reason') or '-':<13}"
-                     + (f" strain: {strain}" if strain else ""))
+        if s.get("time") is not None:
+            steps += f", {_u(s['time'], 's', '.4g')}"
+        lines.append(f"  {s['index']} {s['name']:<14} {steps:<24} end: {s.get('end_reason') or '-':<13}"
+                     + (f" strain [–]: {strain}" if strain else ""))
     f = info.get("final", {})
     if f.get("p") is not None or f.get("packing_fraction") is not None:
         stress = ", ".join(f"{k} {_g(v)}" for k, v in (f.get("stress") or {}).items())
-        lines.append(f"final: p {_g(f.get('p'))}, q {_g(f.get('q'))}, q/p {_g(f.get('q_over_p'), '.4f')}, "
+        lines.append(f"final: p {_u(f.get('p'), 'Pa')}, q {_u(f.get('q'), 'Pa')}, "
+                     f"q/p {_g(f.get('q_over_p'), '.4f')}, "
                      f"packing fraction {_g(f.get('packing_fraction'), '.4f')}, z {_g(f.get('coordination'), '.3f')}, "
-                     f"contacts {_g(f.get('n_contacts'))}" + (f"\n       stress [{stress}]" if stress else ""))
+                     f"contacts {_g(f.get('n_contacts'))}" + (f"\n       stress [Pa]: {stress}" if stress else ""))
         if f.get("strain"):
-            lines.append("       strain from the start: "
+            lines.append("       strain from the start [–]: "
                          + ", ".join(f"{k} {v:+.4f}" for k, v in f["strain"].items() if v is not None))
     sn = info["snapshots"]
     if sn["frames"]:
-        lines.append(f"snapshots: {sn['frames']} (last at step {sn['last_step']}, t {_g(sn['last_time'])})")
+        lines.append(f"snapshots: {sn['frames']} (last at step {sn['last_step']}, t {_u(sn['last_time'], 's')})")
     if info.get("checkpoint"):
         ck = info["checkpoint"]
-        lines.append(f"checkpoint: step {ck.get('step')}, t {_g(ck.get('time'))}, stage index {ck.get('stage')}, "
+        lines.append(f"checkpoint: step {ck.get('step')}, t {_u(ck.get('time'), 's')}, stage index {ck.get('stage')}, "
                      f"{ck.get('n_particles')} grains")
     t = info.get("timings") or {}
     if "total_s" in t:
@@ -596,4 +663,6 @@ def format_info(info: dict) -> str:
                      f"{t.get('simulation_s', 0):.2f} s, {t.get('steps_per_s') or 0:.1f} steps/s)")
     elif t.get("wall_time_at_last_row_s") is not None:
         lines.append(f"timings: {t['wall_time_at_last_row_s']:.2f} s of wall time at the last log row")
+    if info.get("resume"):
+        lines.append(f"resume: {info['resume']}")
     return "\n".join(lines)
