@@ -198,7 +198,8 @@ def test_info_says_how_to_resume_an_unfinished_run(limited_run, tmp_path):
     info = run_info(run)
     assert info["status"] == "limit_reached"
     hint = info["resume"]
-    assert f"`cdsim resume {run}`" in hint and f"`cdsim run {run / 'case.toml'} -o {run} --resume`" in hint
+    # stopped at a limit with on_limit = "stop": only `cdsim resume` runs the rest (`run --resume` leaves it)
+    assert f"`cdsim resume {run}`" in hint and "--resume" not in hint
     assert "stages that were not run" in hint and "step 40" in hint
     assert f"resume: {hint}" in format_info(info)
     # killed: no summary.json (a file older than 60 s reads "incomplete")
@@ -208,7 +209,7 @@ def test_info_says_how_to_resume_an_unfinished_run(limited_run, tmp_path):
     assert info["status"].endswith("(no summary.json)") and "cdsim resume" in info["resume"]
     (run / "summary.json").write_bytes(summary)
     # the suggested command works; the resumed run keeps the limit (exit 3) and covers the whole run
-    r = runner.invoke(app, ["run", str(run / "case.toml"), "-o", str(run), "--resume", "--quiet"])
+    r = runner.invoke(app, ["resume", str(run), "--quiet"])
     assert r.exit_code == 3, r.output
     s = json.loads((run / "summary.json").read_text())
     assert s["resumes"] == 1 and s["status"] == "limit_reached"
