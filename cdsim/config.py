@@ -228,9 +228,16 @@ class Solver(_Model):
     tolerance: PositiveFloat = Field(1.0e-3, description="epsilon_f of the stopping rule")
     max_iterations: Annotated[int, Field(ge=1)] = 1000
     min_iterations: Annotated[int, Field(ge=1)] = 2
-    criterion: Literal["quad", "max"] = Field(
-        "quad",
-        description="quad: rms impulse change / mean normal impulse; max: largest change / mean normal impulse",
+    method: Literal["nlgs", "apgd"] = Field(
+        "nlgs", description="nlgs: nonlinear Gauss-Seidel (seed §2.4); apgd: accelerated projected gradient with "
+                            "restart (docs/solver.md: faster on frictionless scenes, serial)"
+    )
+    criterion: Literal["quad", "max", "error", "residual"] | None = Field(
+        None,
+        description="stopping rule (docs/solver.md); default quad for nlgs, residual for apgd. quad: rms impulse "
+                    "change of a sweep / mean normal impulse; max: largest change / mean normal impulse; error: "
+                    "estimated relative impulse error ||P - P*|| / ||P||; residual: rms scaled natural-map "
+                    "residual / mean normal impulse (the log's residual column)",
     )
     relaxation: Annotated[float, Field(gt=0, lt=2)] = Field(1.0, description="over-relaxation factor")
     threads: Annotated[int, Field(ge=1)] = Field(
@@ -246,7 +253,19 @@ class Solver(_Model):
     def _iters(self):
         if self.min_iterations > self.max_iterations:
             raise ValueError("min_iterations must be <= max_iterations")
+        if self.method == "apgd" and self.criterion not in (None, "residual"):
+            raise ValueError(f"criterion {self.criterion!r}: method 'apgd' stops on 'residual' only (its iterates "
+                             "move with momentum: their change is no measure of convergence)")
+        if self.method == "apgd" and self.threads > 1:
+            raise ValueError("threads > 1: method 'apgd' is serial (use threads = 1, or method 'nlgs')")
         return self
+
+    @property
+    def stopping_rule(self) -> str:
+        """The criterion in force: the one given, else quad (nlgs) or residual (apgd)."""
+        if self.criterion is not None:
+            return self.criterion
+        return "residual" if self.method == "apgd" else "quad"
 
 
 # --------------------------------------------------------------------------- [output]

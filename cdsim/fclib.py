@@ -296,7 +296,7 @@ def export_next_step(case, st, stage: int, path=None, source: str = "") -> Expor
     meta = {
         "cdsim_version": __version__, "source": str(source), "stage": int(stage),
         "stage_name": case.stage_name(stage), "step": int(st.step) + 1, "dt": dt, "friction": float(pb.mu),
-        "solver_tolerance": float(sv.tolerance), "solver_criterion": str(sv.criterion),
+        "solver_tolerance": float(sv.tolerance), "solver_criterion": sv.stopping_rule, "solver_method": sv.method,
         "solver_max_iterations": int(sv.max_iterations), "solver_relaxation": float(sv.relaxation),
         "solver_iterations": int(sol["iterations"]), "solver_converged": bool(sol["converged"]),
         "units": "r impulse [N s] of grain i on grain j over the step (force = r / dt); u velocity [m/s]; "

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cdsim.core import contact, integrate, sweep
+from cdsim.core import apgd, contact, integrate, sweep
 from cdsim.core.cellbody import clip_cell_rate
 from cdsim.state import CellBody, Contacts, PairList
 
@@ -43,16 +43,23 @@ def warm_start(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody) -> None:
     clip_cell_rate(cell.hdot, cell.hdot_raw, cell.bound)
 
 
-def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, max_it, use_max, relax=1.0,
-          tangential=True, order=None, symmetric=False, blocks=None, kernel=None):
+def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, max_it, rule, relax=1.0,
+          tangential=True, order=None, symmetric=False, blocks=None, kernel=None, apgd_work=None):
     """Nonlinear Gauss-Seidel (cdsim/core/sweep.py). order: a contact permutation (default: the contact order);
     blocks: (bstart, nblocks, part) of sweep.strip_blocks for the strip-parallel sweep (nblocks > 1; one block
     is the serial sweep over order); kernel: the sweep kernel, None or d the d-specialised one, 0 the generic
-    reference sweep. Returns (iterations, converged, criterion).
+    reference sweep. rule: the stopping rule, sweep.RULE_QUAD / RULE_MAX / RULE_ERROR (a bool is the older
+    use_max: False quad, True max). apgd_work: an APGDWork selects the accelerated projected gradient instead
+    (solve_apgd: rule must be RULE_RESIDUAL; order, symmetric, blocks, kernel, relax unused). Returns
+    (iterations, converged, the rule's last value).
 
     The variant reaches sweep.solve as argument TYPES (None or not: see there), so that numba compiles, and
     caches, only the sweeps this call runs: a 2D serial run never compiles the 3D, reference or parallel
     sweeps."""
+    if apgd_work is not None:
+        if int(rule) != sweep.RULE_RESIDUAL:
+            raise ValueError("the APGD solve stops on the residual rule only")
+        return solve_apgd(n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it, apgd_work)
     d = v.shape[1]
     if kernel is None or kernel == SWEEP_KERNEL[d]:
         reference = None
@@ -66,7 +73,36 @@ def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, m
     else:
         bstart, nblocks, part = blocks
     return sweep.solve(n, contact.DIM[d], reference, perm, True if symmetric else None, bstart, nblocks, part, C, v,
-                       w, inv_m, inv_I, cell, mu, relax, tangential, tol, min_it, max_it, use_max)
+                       w, inv_m, inv_I, cell, mu, relax, tangential, tol, min_it, max_it, int(rule))
+
+
+class APGDWork:
+    """The work space of solve_apgd for up to ``capacity`` contacts and n grains, and the Lipschitz estimate it
+    carries from step to step (the operator changes little between steps: its first backtracking is short)."""
+
+    def __init__(self, dim: int, capacity: int, n_grains: int):
+        self.work = np.zeros((7, capacity, dim))
+        self.dv = np.zeros((n_grains, dim))
+        self.dw = np.zeros((n_grains, 3))
+        self.lip = np.zeros(1)
+        self.sd = np.zeros(capacity)
+
+    def fits(self, capacity: int, n_grains: int) -> bool:
+        return self.work.shape[1] >= capacity and self.dv.shape[0] == n_grains
+
+
+def solve_apgd(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, max_it, ws: APGDWork | None = None,
+               s_every: int = 20):
+    """Accelerated projected gradient (cdsim/core/apgd.py) to a scaled natural-map residual < tol: mutates C.P, v,
+    w and the cell like solve. ws: an APGDWork (one per Stepper; a fresh one when None). Returns (iterations,
+    converged, residual)."""
+    d = v.shape[1]
+    if ws is None or not ws.fits(max(n, 1), v.shape[0]):
+        ws = APGDWork(d, max(n, 1), v.shape[0])
+    scratch = CellBody(np.zeros((d, d)), np.zeros((d, d)), np.full((d, d), np.inf), cell.comps, cell.mask,
+                       float(cell.inv_mh))
+    return apgd.solve(contact.DIM[d], n, C, v, w, inv_m, inv_I, cell, scratch, float(mu), float(tol), int(min_it),
+                      int(max_it), ws.work, ws.dv, ws.dw, ws.lip, ws.sd, int(s_every))
 
 
 def contact_report(n, C: Contacts, mu, v, w, hdot, dt, M):

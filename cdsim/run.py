@@ -368,7 +368,7 @@ class Run:
         st = self.resume_state if resuming else st0
         from cdsim.warmup import warmup
 
-        self.jit_s = warmup(dim, int(case.solver.threads))
+        self.jit_s = warmup(dim, int(case.solver.threads), case.solver.method)
         self.t_sim = time.perf_counter()
         self.c_sim = time.process_time()
         self.stepper = Stepper(case, st)

@@ -27,7 +27,7 @@ from cdsim.cell import integer_inverse, inverse, remap_matrix, volume
 from cdsim.config import Case
 from cdsim.control import CellControl
 from cdsim.core.cellbody import clip_cell_rate
-from cdsim.core.sweep import strip_blocks
+from cdsim.core.sweep import RULES, strip_blocks
 from cdsim.detect import Detector, unlisted_gap_bound
 from cdsim.state import Contacts, Energy, SimState, grain_volume
 
@@ -84,7 +84,8 @@ class Stepper:
         self.tol = float(sv.tolerance)
         self.min_it = int(sv.min_iterations)
         self.max_it = int(sv.max_iterations)
-        self.use_max = sv.criterion == "max"
+        self.rule = RULES[sv.stopping_rule]
+        self.method = sv.method
         self.relax = float(sv.relaxation)
         # threads (solver.threads, docs/performance.md): > 1 selects the block-parallel sweep and detection;
         # the default is the serial forward sweep of the Verlet order
@@ -116,6 +117,7 @@ class Stepper:
         self.bstart = np.zeros(self.threads + 2, np.int64)
         self.part = np.zeros((self.threads, 4))
         self.contacts = Contacts.allocate(self.dim, max(16, 3 * n), False)
+        self.apgd_work = None   # cpu_phases.APGDWork, sized with the contact capacity (method apgd)
         self.control: CellControl | None = None
         self.dt = float(case.simulation.dt)
 
@@ -189,12 +191,20 @@ class Stepper:
             # exact GS sweeps, strips of grains swept concurrently (the cell body, when on, would couple them)
             strip_blocks(n_act, C.i, C.j, st.s, self.threads, self.perm, self.bstart)
             iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
-                                        self.tol, self.min_it, self.max_it, self.use_max, self.relax,
+                                        self.tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential, order=self.perm[:n_act],
                                         blocks=(self.bstart, self.threads, self.part))
+        elif self.method == "apgd":
+            if self.apgd_work is None or not self.apgd_work.fits(C.capacity, st.n):
+                lip = self.apgd_work.lip.copy() if self.apgd_work is not None else None
+                self.apgd_work = cpu_phases.APGDWork(d, C.capacity, st.n)
+                if lip is not None:
+                    self.apgd_work.lip[:] = lip
+            iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
+                                        self.tol, self.min_it, self.max_it, self.rule, apgd_work=self.apgd_work)
         else:
             iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
-                                        self.tol, self.min_it, self.max_it, self.use_max, self.relax,
+                                        self.tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential)
         hdot = cell.hdot
         rate_limited = bool(clip_cell_rate(hdot, cell.hdot_raw, cell.bound))

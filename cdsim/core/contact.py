@@ -81,6 +81,22 @@ def coulomb_disk(x, y, lim):
 
 
 @jit
+def cone_projection(d, yn, y1, y2, mu):
+    """Euclidean projection of (yn, y1[, y2]) on the Coulomb cone |r_t| <= mu r_n (mu = 0: the half-line
+    r_n >= 0, r_t = 0). Returns (r_n, r_1, r_2)."""
+    if mu == 0.0:
+        return max(yn, 0.0), 0.0, 0.0
+    at = math.sqrt(y1 * y1 + y2 * y2) if d == 3 else abs(y1)
+    if at <= mu * yn:
+        return yn, y1, y2
+    if mu * at <= -yn:
+        return 0.0, 0.0, 0.0
+    pn = (yn + mu * at) / (1.0 + mu * mu)
+    f = mu * pn / at
+    return pn, f * y1, f * y2
+
+
+@jit
 def local_solve(pn0, pt10, pt20, un, ut1, ut2, cn, ct1, ct2, wn, wt, mu, relax):
     """The exact Signorini-Coulomb solution of one contact (module docstring). Returns (P_n, P_t1, P_t2)."""
     pn = normal_update(pn0, un, cn, wn, relax)
@@ -333,6 +349,48 @@ def store_warm_start(dim, n, C, pairP, pairT):
 
 
 @jit
+def law_residual_sq(pn, p1, p2, un, u1, u2, wn, wt, mu, d):
+    """Squared scaled natural-map residual of one contact (impulse units): |r - local(r, u)|^2, the change the
+    exact local solution (a Jacobi step) would make to r = (pn, p1[, p2]) at the law velocity
+    (un, u1[, u2]) = (u_n - c_n, u_t + c_t), with the contact's effective masses wn, wt. Zero iff the contact
+    satisfies Signorini-Coulomb. d: 2 or 3 (p2, u2 unused in 2D)."""
+    qn = pn - un * wn
+    if qn < 0.0:
+        qn = 0.0
+    y1 = p1 - u1 * wt
+    y2 = (p2 - u2 * wt) if d == 3 else 0.0
+    q1, q2 = coulomb_disk(y1, y2, mu * qn)
+    r2 = (qn - pn) ** 2 + (q1 - p1) ** 2
+    if d == 3:
+        r2 += (q2 - p2) ** 2
+    return r2
+
+
+@jit
+def scaled_residual(dim, n, C, mu, v, w, hdot):
+    """The log's residual: rms over the contacts of the scaled natural-map residual (law_residual_sq) over the
+    mean normal impulse of the contacts that carry one (contact_report, step.py). Mutates nothing."""
+    d = len(dim)
+    u = np.empty(d)
+    U = np.empty(d)
+    res_sq = 0.0
+    sum_pn = 0.0
+    n_pos = 0
+    for k in range(n):
+        relative_velocity(dim, C, k, v, w, hdot, u, U)
+        pn = C.P[k, 0]
+        res_sq += law_residual_sq(pn, C.P[k, 1], C.P[k, 2] if d == 3 else 0.0, u[0] - C.target[k, 0],
+                                  u[1] + C.target[k, 1], (u[2] + C.target[k, 2]) if d == 3 else 0.0, C.wn[k],
+                                  C.wt[k], mu, d)
+        if pn > 0.0:
+            sum_pn += pn
+            n_pos += 1
+    if n_pos == 0:
+        return 0.0 if res_sq == 0.0 else np.inf
+    return math.sqrt(res_sq / n_pos) / (sum_pn / n_pos)
+
+
+@jit
 def contact_report(dim, n, C, mu, v, w, hdot, dt, M):
     """Diagnostics of the solved step; adds sum P (x) l (the impulse moment) to M (d, d).
 
@@ -357,16 +415,9 @@ def contact_report(dim, n, C, mu, v, w, hdot, dt, M):
     for k in range(n):
         relative_velocity(dim, C, k, v, w, hdot, u, U)
         pn = C.P[k, 0]
-        qn = pn - (u[0] - C.target[k, 0]) * C.wn[k]
-        if qn < 0.0:
-            qn = 0.0
-        wt = C.wt[k]
-        y1 = C.P[k, 1] - (u[1] + C.target[k, 1]) * wt
-        y2 = (C.P[k, 2] - (u[2] + C.target[k, 2]) * wt) if d == 3 else 0.0
-        q1, q2 = coulomb_disk(y1, y2, mu * qn)
-        r2 = (qn - pn) ** 2 + (q1 - C.P[k, 1]) ** 2
-        if d == 3:
-            r2 += (q2 - C.P[k, 2]) ** 2
+        r2 = law_residual_sq(pn, C.P[k, 1], C.P[k, 2] if d == 3 else 0.0, u[0] - C.target[k, 0],
+                             u[1] + C.target[k, 1], (u[2] + C.target[k, 2]) if d == 3 else 0.0, C.wn[k], C.wt[k],
+                             mu, d)
         res_sq += r2
         if r2 > res_max:
             res_max = r2
@@ -425,24 +476,12 @@ def natural_residual(dim, n, C, mu, v, w, hdot):
             ut += u[r] * u[r]
         ut = math.sqrt(ut)
         y[0] = C.P[k, 0] - (u[0] + mu * ut)
-        at = 0.0
         for r in range(1, d):
             y[r] = C.P[k, r] - u[r]
-            at += y[r] * y[r]
-        at = math.sqrt(at)
-        yn = y[0]
-        if at <= mu * yn:
-            pn_ = yn
-            f = 1.0
-        elif mu * at <= -yn:
-            pn_ = 0.0
-            f = 0.0
-        else:
-            pn_ = (yn + mu * at) / (1.0 + mu * mu)
-            f = mu * pn_ / at
-        e = (C.P[k, 0] - pn_) ** 2
-        for r in range(1, d):
-            e += (C.P[k, r] - f * y[r]) ** 2
+        pn_, p1_, p2_ = cone_projection(d, y[0], y[1], y[2] if d == 3 else 0.0, mu)
+        e = (C.P[k, 0] - pn_) ** 2 + (C.P[k, 1] - p1_) ** 2
+        if d == 3:
+            e += (C.P[k, 2] - p2_) ** 2
         tot += e
     return tot
 

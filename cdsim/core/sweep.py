@@ -36,7 +36,7 @@ from numba.core.errors import TypingError
 from numba.extending import overload
 
 from cdsim.core import cellbody, jit, pjit
-from cdsim.core.contact import local_solve, normal_update, sweep_reference
+from cdsim.core.contact import local_solve, normal_update, scaled_residual, sweep_reference
 
 
 @jit
@@ -245,15 +245,73 @@ def sweep(kernel, dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax,
     return specialised(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential)
 
 
+#: stopping rules of solve (solver.criterion): the impulse change of the last sweep (quad: rms, max: largest)
+#: over the mean normal impulse, or the a-posteriori estimate of the relative impulse error (error_estimate)
+RULE_QUAD, RULE_MAX, RULE_ERROR, RULE_RESIDUAL = 0, 1, 2, 3
+RULES = {"quad": RULE_QUAD, "max": RULE_MAX, "error": RULE_ERROR, "residual": RULE_RESIDUAL}
+#: the residual rule checks after k sweeps every max(RESIDUAL_CHECK_MIN, k // RESIDUAL_CHECK_DIV) sweeps: a check
+#: (contact.scaled_residual) costs about 0.6 sweep, so checking costs under 8 % of the solve
+RESIDUAL_CHECK_MIN = 8
+RESIDUAL_CHECK_DIV = 10
+#: error_estimate's fit window, as a fraction of the sweeps done, and its smallest length
+ERROR_WINDOW = 0.25
+ERROR_MIN_WINDOW = 4
+#: error_estimate is evaluated every max(1, k // ERROR_CHECK_DIV) sweeps after k sweeps (its cost: one pass over
+#: P, under 1 % of the solve; the stop comes at most 1/ERROR_CHECK_DIV of the sweeps late)
+ERROR_CHECK_DIV = 16
+
+
 @jit
 def criterion(dsq, dmax, sum_pn, n_pos, use_max):
-    """The stopping rule (a robust form of seed eq. 27, which divides by a force that can vanish): the rms
-    (use_max False) or largest (True) impulse change of the last sweep over the mean normal impulse of the
-    contacts that carry one."""
+    """The change-based stopping rules (a robust form of seed eq. 27, which divides by a force that can
+    vanish): the rms (use_max False) or largest (True) impulse change of the last sweep over the mean normal
+    impulse of the contacts that carry one. Not an error bound: Gauss-Seidel moves ever more slowly as N grows,
+    so the same value means a larger error in a larger sample (docs/solver.md)."""
     if n_pos > 0:
         change = math.sqrt(dmax) if use_max else math.sqrt(dsq / n_pos)
         return change / (sum_pn / n_pos)
     return 0.0 if dsq == 0.0 else np.inf
+
+
+@jit
+def impulse_norm(n, P):
+    """||P||_2 over the first n contacts (all components)."""
+    s = 0.0
+    for k in range(n):
+        for c in range(P.shape[1]):
+            s += P[k, c] * P[k, c]
+    return math.sqrt(s)
+
+
+@jit
+def error_estimate(change, k, n, P):
+    """A-posteriori estimate of the relative impulse error ||P_k - P*||_2 / ||P_k||_2 after k sweeps, from the
+    L2 norms change[j] = ||P_{j+1} - P_j||_2 of the sweeps done (docs/solver.md).
+
+    The error is the sum of the changes still to come. Fit the decay of the change over the last
+    m = max(ERROR_MIN_WINDOW, ERROR_WINDOW k) sweeps by a power law c_j ~ j^-beta; its tail is
+    sum_{j > k} c_j ~ k c_k / (beta - 1). A power law, not a geometric series, because that is how Gauss-Seidel
+    converges on a granular packing before its asymptotic rate sets in (measured: the apparent contraction
+    rate 1 - 1/A of the window has A growing like k for thousands of sweeps). On a geometric sequence
+    c_j = rho^j the same formula is never below the geometric tail: 1.15 x it when k (1 - rho) >> 1 and
+    rho -> 1 (1.7 x for rho = 1/2), 1.6 x at k (1 - rho) = 4, inf below k (1 - rho) ~ 1.2 (too few sweeps to
+    tell the decay from a stagnation; tests/test_stopping_rule.py). inf
+    when the change did not decay fast enough over the window (beta <= 1: no finite tail, e.g. a stagnating
+    frictional solve); 0 when the last sweep changed nothing."""
+    m = max(ERROR_MIN_WINDOW, int(ERROR_WINDOW * k))
+    if k - 1 - m < 0:
+        return np.inf
+    c = change[k - 1]
+    if c == 0.0:
+        return 0.0
+    c0 = change[k - 1 - m]
+    if not c < c0:
+        return np.inf
+    beta = math.log(c0 / c) / math.log(k / (k - m))
+    if beta <= 1.0:
+        return np.inf
+    norm = impulse_norm(n, P)
+    return k * c / ((beta - 1.0) * norm)
 
 
 @pjit
@@ -281,7 +339,7 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
 
 @jit
 def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu, relax,
-          tangential, tol, min_it, max_it, use_max):
+          tangential, tol, min_it, max_it, rule):
     """Nonlinear Gauss-Seidel to convergence: mutates C.P, v, w, cell.hdot, cell.hdot_raw.
 
     The variant is chosen by the TYPES of three arguments, which numba resolves when it compiles solve (dead
@@ -295,13 +353,19 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
                  is still an exact Gauss-Seidel sweep, so the iterates equal the serial ones over perm bit for
                  bit, for any thread count (the cell must not be a body of the sweep then: the blocks would
                  share it). part (nblocks, 4) is work space; nblocks and part are unused when bstart is None.
-    Stops after at least min_it sweeps when criterion(...) < tol. Returns (iterations, converged, criterion).
+    rule: RULE_QUAD / RULE_MAX (criterion, every sweep), RULE_ERROR (error_estimate, every
+    max(1, it // ERROR_CHECK_DIV) sweeps) or RULE_RESIDUAL (contact.scaled_residual: the log's residual, after
+    the first sweep and then every max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV) sweeps). Stops after at
+    least min_it sweeps when the rule's value < tol.
+    Returns (iterations, converged, the rule's last value).
     """
     it = 0
     crit = np.inf
     converged = False
     if n == 0:
         return 0, True, 0.0
+    change = np.empty(max_it if rule == RULE_ERROR else 0)
+    next_check = ERROR_MIN_WINDOW + 1 if rule == RULE_ERROR else 1
     while it < max_it:
         if bstart is not None:
             dsq, dmax, sum_pn, n_pos = sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m,
@@ -318,7 +382,19 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
             dsq, dmax, sum_pn, n_pos = sweep_with(dim, reference, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell,
                                                   mu, relax, tangential)
         it += 1
-        crit = criterion(dsq, dmax, sum_pn, n_pos, use_max)
+        if rule == RULE_ERROR:
+            change[it - 1] = math.sqrt(dsq)
+            if it < next_check:
+                continue
+            next_check = it + max(1, it // ERROR_CHECK_DIV)
+            crit = error_estimate(change, it, n, C.P)
+        elif rule == RULE_RESIDUAL:
+            if it < next_check:
+                continue
+            next_check = it + max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV)
+            crit = scaled_residual(dim, n, C, mu, v, w, cell.hdot)
+        else:
+            crit = criterion(dsq, dmax, sum_pn, n_pos, rule == RULE_MAX)
         if it >= min_it and crit < tol:
             converged = True
             break

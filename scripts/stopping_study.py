@@ -1,0 +1,130 @@
+"""What a solver tolerance buys: relative impulse error, stress error, sweeps and time per stopping rule.
+
+For each (dimension, N, friction) a dense packing is made by bench_speed.prepare (isotropic compression to
+P0 = 1e4 Pa under stress control, 300 steps, cached in --cache), sheared 50 steps at constant sigma_yy (xy
+strain rate 1/s, the other components fixed) and the contact problems of the next --problems steps are
+captured (the Stepper's own warm start). Each problem is solved
+
+  * to a reference: the error rule at --ref-tol (or --ref-max sweeps, whichever first; the reference's own
+    estimated error is reported: a frictional reference that does not get there is marked);
+  * from the same warm start with each rule (quad: the rms impulse change over the mean normal impulse, the
+    old default; error: the estimated relative impulse error, docs/solver.md) at each tolerance.
+
+Reported per solve: sweeps, CPU time, the relative impulse error ||P - P*|| / ||P*|| (L2 over all
+components) and its max-norm form, the stress error max_kl |sigma_kl - sigma*_kl| / p* (sigma = sum P (x) l /
+(V dt), p* = tr sigma* / d) and the scaled natural-map residual (the log's residual column).
+
+    python scripts/stopping_study.py --dim 2 --n 1000 10000 --friction 0 0.5 --out runs/stopping_study
+"""
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cdsim import bench_speed as bs  # noqa: E402
+from cdsim import phases  # noqa: E402
+from cdsim.config import case_from_dict  # noqa: E402
+from cdsim.core.sweep import RULES  # noqa: E402
+
+
+def problems(dim, n, mu, count, cache):
+    _, st = bs.prepare(n, mu, 1, cache, 300, 0, dim=dim)
+    stage = bs.shear_stage(dim)
+    stage["control"]["yy"] = {"stress": bs.P0}
+    case = case_from_dict(bs.case_dict(n, mu, 1, [bs.iso_stage(dim), stage], dim=dim))
+    st = bs.clone(st)
+    stp = bs.make_stepper(case, st, 1)
+    for _ in range(50):
+        rep = stp.step(st)
+    info = {"Z": rep.coordination, "phi": stp.packing_fraction(st), "sweeps_at_default": rep.iterations}
+    return bs.capture_problems(case, st, 2 * count - 1, every=2), info
+
+
+def solve(pb, rule, tol, max_it):
+    wk = bs.Work(pb)
+    t0 = time.process_time()
+    it, conv, est = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
+                                 RULES[rule], 1.0, wk.mu != 0.0)
+    t = time.process_time() - t0
+    M = np.zeros((pb.dim, pb.dim))
+    r = phases.contact_report(pb.n, wk.C, wk.mu, wk.v, wk.w, wk.cell.hdot, bs.DT, M)
+    mean_pn = r[2] / max(1, r[3])
+    res = math.sqrt(r[0] / max(1, r[3])) / mean_pn if mean_pn > 0 else 0.0
+    return dict(sweeps=int(it), converged=bool(conv), estimate=float(est), cpu_s=t, residual=res), wk, M
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dim", type=int, nargs="+", default=[2])
+    ap.add_argument("--n", type=int, nargs="+", default=[1000, 10000])
+    ap.add_argument("--friction", type=float, nargs="+", default=[0.0, 0.5])
+    ap.add_argument("--problems", type=int, default=2)
+    ap.add_argument("--tol-quad", type=float, nargs="+", default=[1e-3, 1e-4, 1e-5])
+    ap.add_argument("--tol-error", type=float, nargs="+", default=[1e-1, 3e-2, 1e-2, 1e-3])
+    ap.add_argument("--ref-tol", type=float, default=1e-7)
+    ap.add_argument("--ref-max", type=int, default=400000)
+    ap.add_argument("--max-it", type=int, default=400000, help="sweep cap of the measured solves")
+    ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "bench_cache")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "stopping_study")
+    a = ap.parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for dim in a.dim:
+        for n in a.n:
+            for mu in a.friction:
+                pbs, info = problems(dim, n, mu, a.problems, a.cache)
+                print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}", flush=True)
+                for ip, pb in enumerate(pbs):
+                    ref, wref, Mref = solve(pb, "error", a.ref_tol, a.ref_max)
+                    Pref = wref.C.P
+                    nrm, mx = np.linalg.norm(Pref), np.abs(Pref).max()
+                    p_ref = np.trace(Mref) / dim
+                    print(f"  problem {ip}: {pb.n} contacts, reference {ref['sweeps']} sweeps, estimate "
+                          f"{ref['estimate']:.1e}, residual {ref['residual']:.1e} ({ref['cpu_s']:.1f} s)", flush=True)
+                    for rule, tols in (("quad", a.tol_quad), ("error", a.tol_error)):
+                        for tol in tols:
+                            r, wk, M = solve(pb, rule, tol, a.max_it)
+                            dP = wk.C.P - Pref
+                            r.update(dim=dim, N=n, mu=mu, problem=ip, contacts=pb.n, rule=rule, tol=tol,
+                                     err_l2=float(np.linalg.norm(dP) / nrm), err_max=float(np.abs(dP).max() / mx),
+                                     err_stress=float(np.abs(M - Mref).max() / p_ref),
+                                     ref_sweeps=ref["sweeps"], ref_estimate=ref["estimate"],
+                                     ref_residual=ref["residual"], Z=info["Z"], phi=info["phi"])
+                            rows.append(r)
+                            print(f"    {rule} {tol:.0e}: {r['sweeps']} sweeps {r['cpu_s']:.2f} s, impulse error "
+                                  f"{r['err_l2']:.1e} (max {r['err_max']:.1e}), stress {r['err_stress']:.1e}, "
+                                  f"estimate {r['estimate']:.1e}", flush=True)
+                (a.out / "rows.json").write_text(json.dumps(rows, indent=1))
+    write_table(a.out, rows)
+    return 0
+
+
+def write_table(out, rows):
+    """Median over the problems of each (d, N, mu, rule, tol)."""
+    keys = sorted({(r["dim"], r["N"], r["mu"], r["rule"], r["tol"]) for r in rows},
+                  key=lambda k: (k[0], k[2], k[3], -k[4], k[1]))
+    lines = ["| d | mu | rule | tolerance | N | impulse error L2 | max | stress error / p | sweeps | CPU s | "
+             "residual | reference |", "|" + "---|" * 12]
+    for k in keys:
+        g = [r for r in rows if (r["dim"], r["N"], r["mu"], r["rule"], r["tol"]) == k]
+        med = {c: float(np.median([r[c] for r in g])) for c in ("err_l2", "err_max", "err_stress", "sweeps",
+                                                                  "cpu_s", "residual", "ref_estimate")}
+        unconv = sum(not r["converged"] for r in g)
+        lines.append(f"| {k[0]} | {k[2]:g} | {k[3]} | {k[4]:.0e} | {k[1]} | {med['err_l2']:.2e} | "
+                     f"{med['err_max']:.2e} | {med['err_stress']:.2e} | {med['sweeps']:.0f}"
+                     f"{' (' + str(unconv) + ' capped)' if unconv else ''} | {med['cpu_s']:.2f} | "
+                     f"{med['residual']:.1e} | est. {med['ref_estimate']:.0e} |")
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,227 @@
+"""The error stopping rule (solver.criterion = "error", cdsim/core/sweep.py: error_estimate) against an
+independent oracle: on frictionless problems the contact problem is the convex QP
+
+    min 1/2 r' W r + q' r   subject to r_n >= 0     (u = W r + q, cdsim/export_fc.py)
+
+solved here by a primal-dual active-set method with a sparse direct solve (scipy), not by Gauss-Seidel. The
+rule promises a relative impulse error ||P - P*|| / ||P*|| near its tolerance (docs/solver.md): measured
+0.4-1.4 x tol at N = 10^3 and 10^4; asserted here within [tol / 20, 2 tol] at two sizes, so that a rule that
+stops too early (the old change rule: 25 % error at 1e-3) or far too late fails.
+
+Packings as in tests/test_solver_variants.py: frictionless, compressed briefly (phi ~ 0.83) and sheared at
+constant volume, problems captured from the Stepper with its warm start.
+"""
+
+import numpy as np
+import pytest
+
+from cdsim import bench_speed as bs
+from cdsim import phases
+from cdsim.core.sweep import RULE_ERROR, RULE_QUAD, error_estimate
+from cdsim.export_fc import export_problem
+
+SIZES = (300, 1200)
+
+
+@pytest.fixture(scope="module")
+def problems(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("packings")
+    out = {}
+    for n in SIZES:
+        case, st = bs.prepare(n, 0.0, 3, folder, 40, 40, log=lambda *a: None)
+        out[n] = bs.capture_problems(case, st, 3, every=2)
+    return out
+
+
+def qp_solution(W, q, r0):
+    """Primal-dual active-set solution of min 1/2 r'Wr + q'r, r >= 0 on the normal components (frictionless: the
+    tangential rows are dropped). Exact up to the linear solve; raises if it does not settle."""
+    import scipy.sparse.linalg as spla
+
+    Wn, qn = W, q
+    active = r0 > 0.0
+    for _ in range(200):
+        r = np.zeros_like(qn)
+        idx = np.flatnonzero(active)
+        if idx.size:
+            r[idx] = spla.spsolve(Wn[idx][:, idx].tocsc(), -qn[idx])
+        u = Wn @ r + qn
+        new = (r > 0.0) & active | (~active & (u < 0.0))
+        if np.array_equal(new, active):
+            return r, u
+        active = new
+    raise AssertionError("active set did not settle")
+
+
+def normal_problem(pb):
+    """(W_nn, q_n, r0_n) of the frictionless problem: the normal rows and columns of export_problem."""
+    prob = export_problem(pb, sparse=True)
+    d = prob["dim"]
+    sel = np.arange(pb.n) * d
+    return prob["W"].tocsr()[sel][:, sel], prob["q"][sel], prob["r0"][sel]
+
+
+def gs(pb, tol, rule, max_it=400000):
+    wk = bs.Work(pb)
+    it, conv, est = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, 0.0, tol, 1, max_it, rule,
+                                 1.0, False)
+    return it, conv, est, wk.C.P[:, 0].copy()
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_gauss_seidel_reaches_the_qp_solution(problems, n):
+    """Gauss-Seidel with the error rule at 1e-9 equals the QP solution to 1e-8 (relative L2), and the QP
+    solution satisfies the KKT conditions (r >= 0, u >= 0, r u = 0) to round-off."""
+    for pb in problems[n]:
+        W, q, r0 = normal_problem(pb)
+        r_qp, u_qp = qp_solution(W, q, r0)
+        scale_u = np.abs(q).max()
+        assert r_qp.min() >= -1e-12 * r_qp.max()
+        assert u_qp.min() >= -1e-10 * scale_u
+        assert np.abs(r_qp * u_qp).max() <= 1e-10 * scale_u * r_qp.max()
+        it, conv, est, p = gs(pb, 1e-9, RULE_ERROR)
+        assert conv
+        assert np.linalg.norm(p - r_qp) <= 1e-8 * np.linalg.norm(r_qp)
+
+
+@pytest.mark.parametrize("tol", [1e-2, 1e-3])
+def test_error_rule_bounds_the_impulse_error_at_two_sizes(problems, tol):
+    """At tolerance tol the error rule stops with a relative impulse error in [tol / 20, 2 tol] at N = 300 and
+    1200: the same tolerance means the same error at both sizes."""
+    ratios = {}
+    for n in SIZES:
+        for pb in problems[n]:
+            W, q, r0 = normal_problem(pb)
+            r_qp, _ = qp_solution(W, q, r0)
+            it, conv, est, p = gs(pb, tol, RULE_ERROR)
+            assert conv and est < tol
+            ratios.setdefault(n, []).append(np.linalg.norm(p - r_qp) / np.linalg.norm(r_qp) / tol)
+    for n, rs in ratios.items():
+        assert max(rs) <= 2.0, (n, rs)
+        assert min(rs) >= 0.05, (n, rs)
+
+
+def test_change_rule_is_not_an_error_bound(problems):
+    """Why the error rule exists: at the old default (rms change / mean normal impulse < 1e-3) the impulses are
+    still far from the solution (here more than 10 x the tolerance)."""
+    pb = problems[SIZES[1]][0]
+    W, q, r0 = normal_problem(pb)
+    r_qp, _ = qp_solution(W, q, r0)
+    it, conv, crit, p = gs(pb, 1e-3, RULE_QUAD)
+    assert conv
+    assert np.linalg.norm(p - r_qp) / np.linalg.norm(r_qp) > 1e-2
+
+
+def test_error_estimate_on_sequences():
+    """error_estimate on synthetic change sequences whose tail is known: a geometric sequence c_j = rho^j (tail
+    c_k rho / (1 - rho)): never below the tail, 1.15-1.7 x it when k (1 - rho) >> 1, 1.6 x at k (1 - rho) = 4, inf
+    when too few sweeps were seen to tell a geometric decay from a stagnation (k (1 - rho) < 1.2); a power law
+    c_j = j^-2 (tail ~ c_k k); inf when the change stops decaying (j^-1/2: no finite tail) or grows; 0 for a
+    zero change."""
+    P = np.ones((4, 2)) / np.sqrt(8.0)          # ||P|| = 1
+    k = 400
+    for rho, most in ((0.5, 1.7), (0.9, 1.25), (0.99, 1.7)):
+        c = rho ** np.arange(1, k + 1)
+        est = error_estimate(c, k, 4, P)
+        tail = c[-1] * rho / (1.0 - rho)
+        assert tail <= est <= most * tail, (rho, est / tail)
+    assert error_estimate(0.999 ** np.arange(1, k + 1), k, 4, P) == np.inf
+    c = np.arange(1, k + 1, dtype=float) ** -2.0
+    tail = (np.arange(k + 1, 10 ** 7, dtype=float) ** -2.0).sum()
+    assert tail <= error_estimate(c, k, 4, P) <= 1.3 * tail
+    assert error_estimate(np.arange(1, k + 1, dtype=float) ** -0.5, k, 4, P) == np.inf
+    assert error_estimate(np.arange(1, k + 1, dtype=float), k, 4, P) == np.inf
+    c = np.ones(k)
+    c[-1] = 0.0
+    assert error_estimate(c, k, 4, P) == 0.0
+    assert error_estimate(np.ones(3), 3, 4, P) == np.inf   # fewer sweeps than the window
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_apgd_reaches_the_qp_solution(problems, n):
+    """APGD (cdsim/core/apgd.py) on the frictionless problem: its solution equals the QP solution to 1e-8."""
+    for pb in problems[n]:
+        W, q, r0 = normal_problem(pb)
+        r_qp, _ = qp_solution(W, q, r0)
+        wk = bs.Work(pb)
+        it, conv, res = phases.solve_apgd(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, 0.0, 1e-13, 1,
+                                          200000)
+        print(n, it, res)
+        assert conv
+        assert np.linalg.norm(wk.C.P[:, 0] - r_qp) <= 1e-8 * np.linalg.norm(r_qp)
+
+
+@pytest.fixture(scope="module")
+def problems_cell(tmp_path_factory):
+    """Frictionless and frictional problems with the cell in the sweep (sigma_yy controlled), 2D and 3D."""
+    from cdsim.config import case_from_dict
+
+    folder = tmp_path_factory.mktemp("packings_cell")
+    out = {}
+    for dim, n in ((2, 300), (3, 200)):
+        for mu in (0.0, 0.5):
+            _, st = bs.prepare(n, mu, 5, folder, 60, 0, log=lambda *a: None, dim=dim)
+            stage = bs.shear_stage(dim)
+            stage["control"]["yy"] = {"stress": bs.P0}
+            case = case_from_dict(bs.case_dict(n, mu, 5, [bs.iso_stage(dim), stage], dim=dim))
+            st = bs.clone(st)
+            stp = bs.make_stepper(case, st, 1)
+            for _ in range(10):
+                stp.step(st)
+            out[dim, mu] = bs.capture_problems(case, st, 3, every=2)
+    return out
+
+
+def _residual(pb, wk):
+    from cdsim.core.contact import DIM, scaled_residual
+
+    return scaled_residual(DIM[pb.dim], pb.n, wk.C, wk.mu, wk.v, wk.w, wk.cell.hdot)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_apgd_and_gauss_seidel_agree_with_the_cell_in_the_sweep(problems_cell, dim):
+    """Frictionless, sigma_yy-controlled cell a body of the solve: APGD and Gauss-Seidel, both converged, give
+    the same impulses (1e-7 relative) and the same cell rate; each reaches the residual it reports."""
+    for pb in problems_cell[dim, 0.0]:
+        assert pb.cell.comps.shape[0] > 0
+        wa = bs.Work(pb)
+        it_a, conv_a, res_a = phases.solve_apgd(pb.n, wa.C, wa.v, wa.w, pb.inv_m, pb.inv_I, wa.cell, 0.0, 1e-12, 1,
+                                                100000)
+        assert conv_a and _residual(pb, wa) < 2e-12
+        it_g, conv_g, est, p = gs(pb, 1e-10, RULE_ERROR)
+        assert conv_g
+        assert np.linalg.norm(wa.C.P[:, 0] - p) <= 1e-7 * np.linalg.norm(p)
+        wg = bs.Work(pb)
+        phases.solve(pb.n, wg.C, wg.v, wg.w, pb.inv_m, pb.inv_I, wg.cell, 0.0, 1e-10, 1, 400000, RULE_ERROR, 1.0,
+                     False)
+        assert np.allclose(wa.cell.hdot, wg.cell.hdot, rtol=0, atol=1e-7 * np.abs(wg.cell.hdot).max())
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_residual_rule_and_apgd_reach_the_residual_they_claim(problems_cell, dim):
+    """On frictional and frictionless problems (cell in the sweep) both the Gauss-Seidel residual rule and APGD
+    stop at a scaled natural-map residual below the tolerance, recomputed here from the bodies; the
+    Gauss-Seidel check schedule stops at most max(8, k/10) sweeps after the first sweep k where it held."""
+    from cdsim.core.sweep import RULE_RESIDUAL
+
+    for mu in (0.0, 0.5):
+        for pb in problems_cell[dim, mu]:
+            tol = 1e-4
+            wk = bs.Work(pb)
+            it, conv, res = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, 100000,
+                                         RULE_RESIDUAL, 1.0, mu != 0.0)
+            assert conv and res < tol and abs(_residual(pb, wk) - res) <= 1e-12
+            # the first sweep at which the residual held, from the same start
+            w1 = bs.Work(pb)
+            first = None
+            for k in range(1, it + 1):
+                phases.solve(pb.n, w1.C, w1.v, w1.w, pb.inv_m, pb.inv_I, w1.cell, w1.mu, 0.0, 1, 1, RULE_QUAD, 1.0,
+                             mu != 0.0)
+                if _residual(pb, w1) < tol:
+                    first = k
+                    break
+            assert first is not None and it <= first + max(8, first // 10) + 1
+            wa = bs.Work(pb)
+            it_a, conv_a, res_a = phases.solve_apgd(pb.n, wa.C, wa.v, wa.w, pb.inv_m, pb.inv_I, wa.cell, wa.mu, tol, 1,
+                                                    100000)
+            assert conv_a and res_a < tol and abs(_residual(pb, wa) - res_a) <= 1e-9 * tol
