@@ -228,14 +228,16 @@ class Solver(_Model):
     tolerance: PositiveFloat = Field(1.0e-3, description="epsilon_f of the stopping rule")
     max_iterations: Annotated[int, Field(ge=1)] = 1000
     min_iterations: Annotated[int, Field(ge=1)] = 2
-    method: Literal["nlgs", "apgd"] = Field(
+    method: Literal["nlgs", "apgd", "newton"] = Field(
         "nlgs", description="nlgs: nonlinear Gauss-Seidel (seed §2.4); apgd: accelerated projected gradient with "
-                            "restart (docs/solver.md: faster on frictionless scenes, serial)"
+                            "restart; newton: semismooth Newton, sparse direct solves, frictionless scenes only "
+                            "(docs/solver.md: both faster than nlgs on frictionless scenes only; serial)"
     )
     criterion: Literal["quad", "max", "error", "residual"] | None = Field(
         None,
-        description="stopping rule (docs/solver.md); default quad for nlgs, residual for apgd. quad: rms impulse "
-                    "change of a sweep / mean normal impulse; max: largest change / mean normal impulse; error: "
+        description="stopping rule (docs/solver.md); default quad for nlgs, residual for apgd and newton. quad: "
+                    "rms impulse change of a sweep / mean normal impulse; max: largest change / mean normal impulse; "
+                    "error: "
                     "estimated relative impulse error ||P - P*|| / ||P||; residual: rms scaled natural-map "
                     "residual / mean normal impulse (the log's residual column)",
     )
@@ -253,19 +255,19 @@ class Solver(_Model):
     def _iters(self):
         if self.min_iterations > self.max_iterations:
             raise ValueError("min_iterations must be <= max_iterations")
-        if self.method == "apgd" and self.criterion not in (None, "residual"):
-            raise ValueError(f"criterion {self.criterion!r}: method 'apgd' stops on 'residual' only (its iterates "
-                             "move with momentum: their change is no measure of convergence)")
-        if self.method == "apgd" and self.threads > 1:
-            raise ValueError("threads > 1: method 'apgd' is serial (use threads = 1, or method 'nlgs')")
+        if self.method != "nlgs" and self.criterion not in (None, "residual"):
+            raise ValueError(f"criterion {self.criterion!r}: method {self.method!r} stops on 'residual' only (its "
+                             "iterates are not Gauss-Seidel sweeps: their change is no measure of convergence)")
+        if self.method != "nlgs" and self.threads > 1:
+            raise ValueError(f"threads > 1: method {self.method!r} is serial (use threads = 1, or method 'nlgs')")
         return self
 
     @property
     def stopping_rule(self) -> str:
-        """The criterion in force: the one given, else quad (nlgs) or residual (apgd)."""
+        """The criterion in force: the one given, else quad (nlgs) or residual (apgd, newton)."""
         if self.criterion is not None:
             return self.criterion
-        return "residual" if self.method == "apgd" else "quad"
+        return "quad" if self.method == "nlgs" else "residual"
 
 
 # --------------------------------------------------------------------------- [output]
@@ -396,6 +398,10 @@ class Case(_Model):
                              "cell.packing_fraction"))
         if self.cell.h is not None:
             problems += _check_h(self.cell.h, dim)
+        if self.solver.method == "newton" and self.contact.friction != 0.0:
+            problems.append(("solver.method", f"'newton' solves frictionless scenes only (contact.friction = "
+                             f"{self.contact.friction}; with friction its line search stalls on dense packings: "
+                             "docs/solver.md); use 'nlgs'"))
         if self.cell.packing_fraction is not None:
             lim = MAX_GENERATED_PACKING_FRACTION[dim]
             if self.cell.packing_fraction > lim:

@@ -44,21 +44,26 @@ def warm_start(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody) -> None:
 
 
 def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, max_it, rule, relax=1.0,
-          tangential=True, order=None, symmetric=False, blocks=None, kernel=None, apgd_work=None):
+          tangential=True, order=None, symmetric=False, blocks=None, kernel=None, apgd_work=None, newton=False):
     """Nonlinear Gauss-Seidel (cdsim/core/sweep.py). order: a contact permutation (default: the contact order);
     blocks: (bstart, nblocks, part) of sweep.strip_blocks for the strip-parallel sweep (nblocks > 1; one block
     is the serial sweep over order); kernel: the sweep kernel, None or d the d-specialised one, 0 the generic
     reference sweep. rule: the stopping rule, sweep.RULE_QUAD / RULE_MAX / RULE_ERROR (a bool is the older
     use_max: False quad, True max). apgd_work: an APGDWork selects the accelerated projected gradient instead
-    (solve_apgd: rule must be RULE_RESIDUAL; order, symmetric, blocks, kernel, relax unused). Returns
+    (solve_apgd: rule must be RULE_RESIDUAL; order, symmetric, blocks, kernel, relax unused); newton=True the
+    semismooth Newton method (cdsim/newton.py, same conditions). Returns
     (iterations, converged, the rule's last value).
 
     The variant reaches sweep.solve as argument TYPES (None or not: see there), so that numba compiles, and
     caches, only the sweeps this call runs: a 2D serial run never compiles the 3D, reference or parallel
     sweeps."""
-    if apgd_work is not None:
+    if apgd_work is not None or newton:
         if int(rule) != sweep.RULE_RESIDUAL:
-            raise ValueError("the APGD solve stops on the residual rule only")
+            raise ValueError("the APGD and Newton solves stop on the residual rule only")
+        if newton:
+            from cdsim import newton as newton_solver
+
+            return newton_solver.solve(n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it)
         return solve_apgd(n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it, apgd_work)
     d = v.shape[1]
     if kernel is None or kernel == SWEEP_KERNEL[d]:

@@ -180,8 +180,8 @@ def _residual(pb, wk):
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_apgd_and_gauss_seidel_agree_with_the_cell_in_the_sweep(problems_cell, dim):
-    """Frictionless, sigma_yy-controlled cell a body of the solve: APGD and Gauss-Seidel, both converged, give
-    the same impulses (1e-7 relative) and the same cell rate; each reaches the residual it reports."""
+    """Frictionless, sigma_yy-controlled cell a body of the solve: APGD, Gauss-Seidel and Newton, converged,
+    give the same impulses (1e-7 relative) and the same cell rate; each reaches the residual it reports."""
     for pb in problems_cell[dim, 0.0]:
         assert pb.cell.comps.shape[0] > 0
         wa = bs.Work(pb)
@@ -195,12 +195,20 @@ def test_apgd_and_gauss_seidel_agree_with_the_cell_in_the_sweep(problems_cell, d
         phases.solve(pb.n, wg.C, wg.v, wg.w, pb.inv_m, pb.inv_I, wg.cell, 0.0, 1e-10, 1, 400000, RULE_ERROR, 1.0,
                      False)
         assert np.allclose(wa.cell.hdot, wg.cell.hdot, rtol=0, atol=1e-7 * np.abs(wg.cell.hdot).max())
+        from cdsim import newton
+
+        wn = bs.Work(pb)
+        it_n, conv_n, res_n = newton.solve(pb.n, wn.C, wn.v, wn.w, pb.inv_m, pb.inv_I, wn.cell, 0.0, 1e-12, 1, 100)
+        assert conv_n and _residual(pb, wn) < 2e-12
+        assert np.linalg.norm(wn.C.P[:, 0] - p) <= 1e-7 * np.linalg.norm(p)
+        assert np.allclose(wn.cell.hdot, wg.cell.hdot, rtol=0, atol=1e-7 * np.abs(wg.cell.hdot).max())
 
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_residual_rule_and_apgd_reach_the_residual_they_claim(problems_cell, dim):
-    """On frictional and frictionless problems (cell in the sweep) both the Gauss-Seidel residual rule and APGD
-    stop at a scaled natural-map residual below the tolerance, recomputed here from the bodies; the
+    """On frictional and frictionless problems (cell in the sweep) the Gauss-Seidel residual rule and APGD (and
+    Newton, frictionless) stop at a scaled natural-map residual below the tolerance, recomputed from the bodies;
+    the
     Gauss-Seidel check schedule stops at most max(8, k/10) sweeps after the first sweep k where it held."""
     from cdsim.core.sweep import RULE_RESIDUAL
 
@@ -225,3 +233,25 @@ def test_residual_rule_and_apgd_reach_the_residual_they_claim(problems_cell, dim
             it_a, conv_a, res_a = phases.solve_apgd(pb.n, wa.C, wa.v, wa.w, pb.inv_m, pb.inv_I, wa.cell, wa.mu, tol, 1,
                                                     100000)
             assert conv_a and res_a < tol and abs(_residual(pb, wa) - res_a) <= 1e-9 * tol
+            if mu == 0.0:   # Newton is offered for frictionless scenes only (config: solver.method)
+                from cdsim import newton
+
+                wn = bs.Work(pb)
+                it_n, conv_n, res_n = newton.solve(pb.n, wn.C, wn.v, wn.w, pb.inv_m, pb.inv_I, wn.cell, 0.0, tol, 1,
+                                                   200)
+                assert conv_n and res_n < tol and abs(_residual(pb, wn) - res_n) <= 1e-6 * tol
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_newton_reaches_the_qp_solution(problems, n):
+    """Semismooth Newton (cdsim/newton.py) on the frictionless problem: the QP solution to 1e-8."""
+    from cdsim import newton
+
+    for pb in problems[n]:
+        W, q, r0 = normal_problem(pb)
+        r_qp, _ = qp_solution(W, q, r0)
+        wk = bs.Work(pb)
+        it, conv, res = newton.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, 0.0, 1e-13, 1, 100)
+        print(n, it, res)
+        assert conv
+        assert np.linalg.norm(wk.C.P[:, 0] - r_qp) <= 1e-8 * np.linalg.norm(r_qp)

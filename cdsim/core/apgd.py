@@ -212,15 +212,22 @@ def solve(dim, n, C, v, w, inv_m, inv_I, cell, scratch, mu, tol, min_it, max_it,
         if it >= min_it and res < tol:
             converged = True
     lip[0] = L
-    # the result on the bodies (the cell through absorb, with its rate bound)
+    put_on_bodies(dim, n, C, gam, v, w, inv_m, inv_I, cell)
+    return it, converged, res
+
+
+@jit
+def put_on_bodies(dim, n, C, R, v, w, inv_m, inv_I, cell):
+    """C.P <- R (n, d), its change applied to the grains and to the cell (absorb: with the rate bound). Mutates
+    C.P, v, w, cell.hdot(_raw)."""
+    d = len(dim)
     pw = np.zeros(3)
     dP = np.empty(d)
     cell_on = cell.comps.shape[0] > 0
     for k in range(n):
         for r in range(d):
-            dP[r] = gam[k, r] - C.P[k, r]
-            C.P[k, r] = gam[k, r]
+            dP[r] = R[k, r] - C.P[k, r]
+            C.P[k, r] = R[k, r]
         apply_impulse(dim, C, k, dP, v, w, inv_m, inv_I, pw)
         if cell_on:
             cellbody.absorb(cell, C.J, k, pw[0], pw[1], pw[2])
-    return it, converged, res

@@ -1,0 +1,127 @@
+"""The contact solvers at equal residual: Gauss-Seidel (nlgs) against APGD (cdsim/core/apgd.py) and, on
+frictionless problems, semismooth Newton (cdsim/newton.py), on the same captured problems, from the same warm
+start.
+
+Problems as in scripts/stopping_study.py (a dense packing compressed to P0 = 1e4 Pa, sheared 50 steps at
+constant sigma_yy, the next steps' problems captured with the Stepper's warm start: the cell is a body of
+both solves). For each target residual (the log's residual: rms scaled natural-map residual / mean normal
+impulse) each method runs to it (nlgs with the residual rule, checked every max(8, k/10) sweeps; APGD and
+Newton check every iteration) and reports its iterations and CPU time; with mu = 0 also the relative impulse
+error against the converged solution (APGD at 1e-12), and for every method the stress difference from
+nlgs's (the frictional impulses are not unique: docs/solver.md).
+
+    python scripts/solver_methods.py --dim 2 3 --n 1000 10000 --friction 0 0.5 --out runs/solver_methods
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cdsim import bench_speed as bs  # noqa: E402
+from cdsim import newton, phases  # noqa: E402
+from cdsim.core.sweep import RULE_RESIDUAL  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "scripts"))
+from stopping_study import problems  # noqa: E402
+
+
+def run(pb, method, tol, max_it, ws):
+    wk = bs.Work(pb)
+    t0 = time.process_time()
+    if method == "newton":
+        it, conv, res = newton.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, 200)
+    elif method == "apgd":
+        it, conv, res = phases.solve_apgd(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
+                                          ws)
+    else:
+        it, conv, res = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
+                                     RULE_RESIDUAL, 1.0, wk.mu != 0.0)
+    t = time.process_time() - t0
+    M = np.zeros((pb.dim, pb.dim))
+    phases.contact_report(pb.n, wk.C, wk.mu, wk.v, wk.w, wk.cell.hdot, bs.DT, M)
+    return dict(iterations=int(it), converged=bool(conv), residual=float(res), cpu_s=t), wk.C.P.copy(), M
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dim", type=int, nargs="+", default=[2])
+    ap.add_argument("--n", type=int, nargs="+", default=[1000, 10000])
+    ap.add_argument("--friction", type=float, nargs="+", default=[0.0, 0.5])
+    ap.add_argument("--problems", type=int, default=2)
+    ap.add_argument("--targets", type=float, nargs="+", default=[1e-3, 1e-4, 1e-5, 1e-6])
+    ap.add_argument("--max-it", type=int, default=100000)
+    ap.add_argument("--newton-max", type=int, default=5000, help="largest contact count given to Newton (its "
+                    "sparse factorisations grow faster than N)")
+    ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "bench_cache")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "solver_methods")
+    a = ap.parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for dim in a.dim:
+        for n in a.n:
+            for mu in a.friction:
+                pbs, info = problems(dim, n, mu, a.problems, a.cache)
+                print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}", flush=True)
+                for ip, pb in enumerate(pbs):
+                    ws = phases.APGDWork(dim, pb.n, pb.v0.shape[0])
+                    ref = None
+                    newton_ok = mu == 0.0 and pb.n <= a.newton_max
+                    methods = ("nlgs", "apgd", "newton") if newton_ok else ("nlgs", "apgd")
+                    if mu == 0.0:
+                        r, ref, _ = run(pb, "apgd", 1e-12, 200000, ws)
+                        print(f"  problem {ip}: {pb.n} contacts, reference (APGD) {r['iterations']} iterations, "
+                              f"residual {r['residual']:.1e}", flush=True)
+                    for tol in a.targets:
+                        out = {}
+                        for method in methods:
+                            ws.lip[0] = 0.0
+                            r, P, M = run(pb, method, tol, a.max_it, ws)
+                            r.update(dim=dim, N=n, mu=mu, problem=ip, contacts=pb.n, method=method, target=tol)
+                            if ref is not None:
+                                r["err_l2"] = float(np.linalg.norm(P - ref) / np.linalg.norm(ref))
+                            out[method] = (r, P, M)
+                            rows.append(r)
+                        Mg = out["nlgs"][2]
+                        p = np.trace(Mg) / dim
+                        line = f"    residual {tol:.0e}:"
+                        for method in methods:
+                            r = out[method][0]
+                            r["stress_diff"] = float(np.abs(out[method][2] - Mg).max() / p)
+                            r["speedup"] = out["nlgs"][0]["cpu_s"] / max(r["cpu_s"], 1e-9)
+                            line += (f" | {method} {r['iterations']} it {r['cpu_s']:.2f} s"
+                                     f"{'' if r['converged'] else ' (capped)'} x{r['speedup']:.2f}"
+                                     + (f" err {r['err_l2']:.1e}" if ref is not None else "")
+                                     + f" dsigma {r['stress_diff']:.1e}")
+                        print(line, flush=True)
+                (a.out / "rows.json").write_text(json.dumps(rows, indent=1))
+    write_table(a.out, rows)
+    return 0
+
+
+def write_table(out, rows):
+    """Medians over the problems of each (d, mu, residual, N, method)."""
+    keys = sorted({(r["dim"], r["mu"], r["target"], r["N"], r["method"]) for r in rows},
+                  key=lambda k: (k[0], k[1], -k[2], k[3], ("nlgs", "apgd", "newton").index(k[4])))
+    lines = ["| d | mu | residual | N | method | iterations | CPU s | speed-up vs nlgs | impulse error | "
+             "stress vs nlgs / p |", "|" + "---|" * 10]
+    for k in keys:
+        g = [r for r in rows if (r["dim"], r["mu"], r["target"], r["N"], r["method"]) == k]
+        med = {c: float(np.median([r[c] for r in g])) for c in ("iterations", "cpu_s", "speedup", "stress_diff")}
+        capped = sum(not r["converged"] for r in g)
+        err = f"{np.median([r['err_l2'] for r in g]):.1e}" if "err_l2" in g[0] else "–"
+        lines.append(f"| {k[0]} | {k[1]:g} | {k[2]:.0e} | {k[3]} | {k[4]} | {med['iterations']:.0f}"
+                     f"{f' ({capped} capped)' if capped else ''} | {med['cpu_s']:.3f} | {med['speedup']:.2f} | {err} | "
+                     f"{med['stress_diff']:.1e} |")
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
