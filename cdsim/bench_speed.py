@@ -613,8 +613,8 @@ def solve_variant(pb: Problem, variant: str, tol: float, max_it: int, min_it: in
     taken out of the sweep, when the scene has one: another problem, for the cost per update), symmetric
     (forward / backward), shuffled (a random contact order), identity_perm (the contact order through the index
     array), blocks (the strip-parallel sweep on
-    ``threads`` threads, strip ordering included in the time; refused with a stress-controlled cell, which
-    couples the strips)."""
+    ``threads`` threads, strip ordering included in the time; with a stress-controlled cell each strip sweeps
+    with its own copy of the cell: sweep.sweep_blocks)."""
     from cdsim import phases
     from cdsim.core.sweep import strip_blocks
 
@@ -622,8 +622,6 @@ def solve_variant(pb: Problem, variant: str, tol: float, max_it: int, min_it: in
         raise ValueError(variant)
     wk = Work(pb, mu, cell_on=variant == "cell_on", cell_off=variant == "cell_off")
     n = pb.n
-    if variant == "blocks" and wk.cell.comps.shape[0] > 0:
-        raise ValueError("blocks: the strip-parallel sweep is exact only without a stress-controlled cell")
     tangential = wk.mu != 0.0 or variant == "general"
     kw: dict = {}
     if variant == "reference":
@@ -793,7 +791,7 @@ def main(quick: bool = False, out: str | Path = "runs/bench_speed", sizes=None, 
          log=print, dim: int = 2) -> dict:
     """The whole benchmark into the report folder ``out``; dim = 3 runs it on spheres (module doc: the 3D
     scene shears at constant sigma_yy). In 3D the 2-thread paths are not measured (detection has no parallel
-    3D kernel, and the sweep stays serial with a stress-controlled cell: they would time the serial code), the
+    3D kernel; the block-parallel sweep with the stress-controlled cell: scripts/solver_methods.py --threads), the
     frictionless scene and the accelerators only up to FRICTIONLESS_MAX / ACCELERATORS_MAX grains and the
     solve variants on captured problems up to VARIANTS_MAX grains (time)."""
     from cdsim.state import grain_volume

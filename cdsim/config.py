@@ -243,8 +243,9 @@ class Solver(_Model):
     )
     relaxation: Annotated[float, Field(gt=0, lt=2)] = Field(1.0, description="over-relaxation factor")
     threads: Annotated[int, Field(ge=1)] = Field(
-        1, description="threads for detection and for the block-parallel sweep (exact Gauss-Seidel over strips "
-                       "of grains; used when no cell component is stress-controlled); 1 = serial"
+        1, description="threads for detection and for the block-parallel sweep (Gauss-Seidel over strips of "
+                       "grains; exact without a stress-controlled cell component, with one each strip sweeps with "
+                       "its own copy of the cell, summed after the strips); 1 = serial"
     )
     overlap_tolerance: Literal["auto"] | NonNegFloat = Field(
         "auto", description="overlap allowance, fraction of the mean diameter: deeper overlaps are pulled back; "

@@ -11,6 +11,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from cdsim.core.cellbody import CellBody  # noqa: F401  (defined with its kernels; re-exported here)
+
 
 @dataclass
 class PairList:
@@ -77,20 +79,6 @@ class Contacts(NamedTuple):
     @property
     def capacity(self) -> int:
         return self.i.shape[0]
-
-
-class CellBody(NamedTuple):
-    """The cell as a body of the sweep for one step (cdsim/core/cellbody.py): hdot (d, d) the clipped cell
-    velocity [m/s], hdot_raw (d, d) the unclipped implicit value, bound (d, d) the rate bound, comps (ns, 2)
-    int64 the stress-controlled components (k, l), mask (d, d) 1.0 on them, inv_mh 1/m_h [1/kg] (0 when
-    ns = 0)."""
-
-    hdot: np.ndarray
-    hdot_raw: np.ndarray
-    bound: np.ndarray
-    comps: np.ndarray
-    mask: np.ndarray
-    inv_mh: float
 
 
 @dataclass

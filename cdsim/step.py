@@ -187,8 +187,9 @@ class Stepper:
         self.w_free[:] = st.w
         B.warm_start(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell)
         # ---- 5. nonlinear Gauss-Seidel, the cell one more body of the sweep
-        if self.threads > 1 and not cell_on:
-            # exact GS sweeps, strips of grains swept concurrently (the cell body, when on, would couple them)
+        if self.threads > 1:
+            # strips of grains swept concurrently: exact GS sweeps without a stress-controlled cell; with one,
+            # each strip sweeps with its own copy of the cell, summed after the strips (sweep.sweep_blocks)
             strip_blocks(n_act, C.i, C.j, st.s, self.threads, self.perm, self.bstart)
             iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
                                         self.tol, self.min_it, self.max_it, self.rule, self.relax,

@@ -32,10 +32,24 @@ sys.path.insert(0, str(ROOT / "scripts"))
 from stopping_study import problems  # noqa: E402
 
 
-def run(pb, method, tol, max_it, ws):
+def run(pb, method, tol, max_it, ws, threads=2):
     wk = bs.Work(pb)
     t0 = time.process_time()
-    if method == "newton":
+    w0 = time.perf_counter()
+    if method == "nlgs2":
+        import numba
+
+        from cdsim.core.sweep import strip_blocks
+
+        numba.set_num_threads(threads)
+        perm = np.zeros(pb.n, np.int64)
+        bstart = np.zeros(threads + 2, np.int64)
+        strip_blocks(pb.n, wk.C.i, wk.C.j, pb.s, threads, perm, bstart)
+        it, conv, res = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
+                                     RULE_RESIDUAL, 1.0, wk.mu != 0.0, order=perm,
+                                     blocks=(bstart, threads, np.zeros((threads, 4))))
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    elif method == "newton":
         it, conv, res = newton.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, 200)
     elif method == "apgd":
         it, conv, res = phases.solve_apgd(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
@@ -44,9 +58,10 @@ def run(pb, method, tol, max_it, ws):
         it, conv, res = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
                                      RULE_RESIDUAL, 1.0, wk.mu != 0.0)
     t = time.process_time() - t0
+    wall = time.perf_counter() - w0
     M = np.zeros((pb.dim, pb.dim))
     phases.contact_report(pb.n, wk.C, wk.mu, wk.v, wk.w, wk.cell.hdot, bs.DT, M)
-    return dict(iterations=int(it), converged=bool(conv), residual=float(res), cpu_s=t), wk.C.P.copy(), M
+    return dict(iterations=int(it), converged=bool(conv), residual=float(res), cpu_s=t, wall_s=wall), wk.C.P.copy(), M
 
 
 def main(argv=None):
@@ -56,7 +71,11 @@ def main(argv=None):
     ap.add_argument("--friction", type=float, nargs="+", default=[0.0, 0.5])
     ap.add_argument("--problems", type=int, default=2)
     ap.add_argument("--targets", type=float, nargs="+", default=[1e-3, 1e-4, 1e-5, 1e-6])
-    ap.add_argument("--max-it", type=int, default=100000)
+    ap.add_argument("--targets-frictional", type=float, nargs="+", default=[1e-3, 1e-4, 1e-5],
+                    help="targets with mu > 0 (Gauss-Seidel stagnates near 1e-5 there: docs/solver.md)")
+    ap.add_argument("--max-it", type=int, default=50000)
+    ap.add_argument("--threads", action="store_true", help="compare the serial sweep with the block-parallel "
+                    "sweep on 2 threads instead (nlgs2; wall time, on a quiet machine)")
     ap.add_argument("--newton-max", type=int, default=5000, help="largest contact count given to Newton (its "
                     "sparse factorisations grow faster than N)")
     ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "bench_cache")
@@ -74,11 +93,13 @@ def main(argv=None):
                     ref = None
                     newton_ok = mu == 0.0 and pb.n <= a.newton_max
                     methods = ("nlgs", "apgd", "newton") if newton_ok else ("nlgs", "apgd")
+                    if a.threads:
+                        methods = ("nlgs", "nlgs2")   # serial against the block-parallel sweep, wall time
                     if mu == 0.0:
                         r, ref, _ = run(pb, "apgd", 1e-12, 200000, ws)
                         print(f"  problem {ip}: {pb.n} contacts, reference (APGD) {r['iterations']} iterations, "
                               f"residual {r['residual']:.1e}", flush=True)
-                    for tol in a.targets:
+                    for tol in (a.targets if mu == 0.0 else a.targets_frictional):
                         out = {}
                         for method in methods:
                             ws.lip[0] = 0.0
@@ -94,8 +115,9 @@ def main(argv=None):
                         for method in methods:
                             r = out[method][0]
                             r["stress_diff"] = float(np.abs(out[method][2] - Mg).max() / p)
-                            r["speedup"] = out["nlgs"][0]["cpu_s"] / max(r["cpu_s"], 1e-9)
-                            line += (f" | {method} {r['iterations']} it {r['cpu_s']:.2f} s"
+                            tk = "wall_s" if a.threads else "cpu_s"
+                            r["speedup"] = out["nlgs"][0][tk] / max(r[tk], 1e-9)
+                            line += (f" | {method} {r['iterations']} it {r['cpu_s']:.2f} s CPU {r['wall_s']:.2f} s wall"
                                      f"{'' if r['converged'] else ' (capped)'} x{r['speedup']:.2f}"
                                      + (f" err {r['err_l2']:.1e}" if ref is not None else "")
                                      + f" dsigma {r['stress_diff']:.1e}")
@@ -108,16 +130,18 @@ def main(argv=None):
 def write_table(out, rows):
     """Medians over the problems of each (d, mu, residual, N, method)."""
     keys = sorted({(r["dim"], r["mu"], r["target"], r["N"], r["method"]) for r in rows},
-                  key=lambda k: (k[0], k[1], -k[2], k[3], ("nlgs", "apgd", "newton").index(k[4])))
-    lines = ["| d | mu | residual | N | method | iterations | CPU s | speed-up vs nlgs | impulse error | "
-             "stress vs nlgs / p |", "|" + "---|" * 10]
+                  key=lambda k: (k[0], k[1], -k[2], k[3], ("nlgs", "nlgs2", "apgd", "newton").index(k[4])))
+    lines = ["| d | mu | residual | N | method | iterations | CPU s | wall s | speed-up vs nlgs | impulse error | "
+             "stress vs nlgs / p |", "|" + "---|" * 11]
     for k in keys:
         g = [r for r in rows if (r["dim"], r["mu"], r["target"], r["N"], r["method"]) == k]
-        med = {c: float(np.median([r[c] for r in g])) for c in ("iterations", "cpu_s", "speedup", "stress_diff")}
+        med = {c: float(np.median([r.get(c, np.nan) for r in g]))
+               for c in ("iterations", "cpu_s", "wall_s", "speedup", "stress_diff")}
         capped = sum(not r["converged"] for r in g)
         err = f"{np.median([r['err_l2'] for r in g]):.1e}" if "err_l2" in g[0] else "–"
         lines.append(f"| {k[0]} | {k[1]:g} | {k[2]:.0e} | {k[3]} | {k[4]} | {med['iterations']:.0f}"
-                     f"{f' ({capped} capped)' if capped else ''} | {med['cpu_s']:.3f} | {med['speedup']:.2f} | {err} | "
+                     f"{f' ({capped} capped)' if capped else ''} | {med['cpu_s']:.3f} | {med['wall_s']:.3f} | "
+                     f"{med['speedup']:.2f} | {err} | "
                      f"{med['stress_diff']:.1e} |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

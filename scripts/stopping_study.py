@@ -74,8 +74,12 @@ def main(argv=None):
     ap.add_argument("--max-it", type=int, default=400000, help="sweep cap of the measured solves")
     ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "bench_cache")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "stopping_study")
+    ap.add_argument("--table-only", action="store_true", help="rewrite table.md from the out folder's rows.json")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
+    if a.table_only:
+        write_table(a.out, json.loads((a.out / "rows.json").read_text()))
+        return 0
     rows = []
     for dim in a.dim:
         for n in a.n:
@@ -108,7 +112,8 @@ def main(argv=None):
 
 
 def write_table(out, rows):
-    """Median over the problems of each (d, N, mu, rule, tol)."""
+    """Median over the problems of each (d, N, mu, rule, tol). A solve that ran as many sweeps as the reference
+    (both capped) has no error to report: its row says so."""
     keys = sorted({(r["dim"], r["N"], r["mu"], r["rule"], r["tol"]) for r in rows},
                   key=lambda k: (k[0], k[2], k[3], -k[4], k[1]))
     lines = ["| d | mu | rule | tolerance | N | impulse error L2 | max | stress error / p | sweeps | CPU s | "
@@ -118,6 +123,12 @@ def write_table(out, rows):
         med = {c: float(np.median([r[c] for r in g])) for c in ("err_l2", "err_max", "err_stress", "sweeps",
                                                                   "cpu_s", "residual", "ref_estimate")}
         unconv = sum(not r["converged"] for r in g)
+        if all(r["sweeps"] >= r["ref_sweeps"] for r in g):
+            # the solve ran as long as the reference: no independent error to report
+            lines.append(f"| {k[0]} | {k[2]:g} | {k[3]} | {k[4]:.0e} | {k[1]} | – | – | – | {med['sweeps']:.0f} "
+                         f"({unconv} capped, = reference) | {med['cpu_s']:.2f} | {med['residual']:.1e} | est. "
+                         f"{med['ref_estimate']:.0e} |")
+            continue
         lines.append(f"| {k[0]} | {k[2]:g} | {k[3]} | {k[4]:.0e} | {k[1]} | {med['err_l2']:.2e} | "
                      f"{med['err_max']:.2e} | {med['err_stress']:.2e} | {med['sweeps']:.0f}"
                      f"{' (' + str(unconv) + ' capped)' if unconv else ''} | {med['cpu_s']:.2f} | "

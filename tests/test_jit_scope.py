@@ -76,15 +76,16 @@ def test_warmup_compiles_only_the_kernels_of_its_dimension(tmp_path, dim):
     assert sigs["sweep_blocks"] == [] and sigs["strip_blocks"] == []   # no parallel path with threads = 1
     assert res[0]["solve_misses"] == 1 and res[0]["solve_hits"] == 0   # compiled (an empty cache)
     if len(res) > 1:
-        # threads = 2: the block-parallel solve as well (the strain-controlled stage), still this dimension only
+        # threads = 2: the block-parallel solve as well (both stages), still this dimension only
         sigs = res[1]["sigs"]
         assert sigs["solve"] == [dim, dim]
         assert sigs["sweep_blocks"] == [dim] and len(sigs["strip_blocks"]) == 1
         assert sigs[other_sweep] == [] and sigs["sweep_reference"] == [] and sigs["sweep"] == []
-        # the blocks' sweep from bstart[b] (int64) besides the serial forward sweep from 0 (a literal), which the
-        # stress-controlled stages still run
+        # the blocks' sweep from bstart[b] (int64) besides the serial forward sweep from 0 (a literal) of the
+        # threads = 1 warmup before it (signatures accumulate in one interpreter)
         assert len(sigs[own_sweep]) == 2 and sigs["sweep_with"] == [dim, dim]
-    # a new interpreter loads the solves from the cache and compiles nothing of the solver
+    # a new interpreter loads the solve from the cache and compiles nothing of the solver: with threads = 2 both
+    # stages (stress- and strain-controlled) take the block-parallel solve, so it is the only solve it loads
     again = probe(tmp_path, steps[-1:])[0]
-    assert again["solve_hits"] == len(res) and again["solve_misses"] == 0
+    assert again["solve_hits"] == 1 and again["solve_misses"] == 0
     assert again["sigs"][own_sweep] == [] and again["sigs"]["sweep_blocks"] == []

@@ -255,3 +255,39 @@ def test_newton_reaches_the_qp_solution(problems, n):
         print(n, it, res)
         assert conv
         assert np.linalg.norm(wk.C.P[:, 0] - r_qp) <= 1e-8 * np.linalg.norm(r_qp)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_block_parallel_sweep_with_the_cell_reaches_the_serial_solution(problems_cell, dim):
+    """Two threads with the sigma_yy-controlled cell in the sweep (each strip with its own copy of the cell,
+    summed after the strips: sweep.sweep_blocks): frictionless, both converged to an estimated error of 1e-9,
+    the impulses and the cell rate equal the serial solve's to 1e-7; frictional, at tolerance 1e-4, it reaches
+    the residual it reports."""
+    import numba
+
+    from cdsim.core.sweep import RULE_RESIDUAL, strip_blocks
+
+    numba.set_num_threads(2)
+    try:
+        for mu in (0.0, 0.5):
+            for pb in problems_cell[dim, mu][:1]:
+                wk = bs.Work(pb)
+                perm = np.zeros(pb.n, np.int64)
+                bstart = np.zeros(4, np.int64)
+                strip_blocks(pb.n, wk.C.i, wk.C.j, pb.s, 2, perm, bstart)
+                assert 0 < bstart[2] and bstart[2] < pb.n    # both strips hold contacts
+                tol, rule = (1e-9, RULE_ERROR) if mu == 0.0 else (1e-4, RULE_RESIDUAL)
+                it, conv, res = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1,
+                                             400000, rule, 1.0, mu != 0.0, order=perm,
+                                             blocks=(bstart, 2, np.zeros((2, 4))))
+                assert conv
+                if mu == 0.0:
+                    wg = bs.Work(pb)
+                    phases.solve(pb.n, wg.C, wg.v, wg.w, pb.inv_m, pb.inv_I, wg.cell, 0.0, 1e-9, 1, 400000,
+                                 RULE_ERROR, 1.0, False)
+                    assert np.linalg.norm(wk.C.P[:, 0] - wg.C.P[:, 0]) <= 1e-7 * np.linalg.norm(wg.C.P[:, 0])
+                    assert np.allclose(wk.cell.hdot, wg.cell.hdot, rtol=0, atol=1e-7 * np.abs(wg.cell.hdot).max())
+                else:
+                    assert res < tol and abs(_residual(pb, wk) - res) <= 1e-12
+    finally:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)

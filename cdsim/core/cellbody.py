@@ -10,7 +10,25 @@ Notation (see cdsim/control.py for the derivation):
            J_kl = sum_{m >= l, (k, m) stress-controlled} l_m (h^-1)_lm   (J = h^-1 l for the usual controls)
 """
 
+from typing import NamedTuple
+
+import numpy as np
+
 from cdsim.core import jit
+
+
+class CellBody(NamedTuple):
+    """The cell as a body of the sweep for one step (this module's kernels): hdot (d, d) the clipped cell
+    velocity [m/s], hdot_raw (d, d) the unclipped implicit value, bound (d, d) the rate bound, comps (ns, 2)
+    int64 the stress-controlled components (k, l), mask (d, d) 1.0 on them, inv_mh 1/m_h [1/kg] (0 when
+    ns = 0)."""
+
+    hdot: np.ndarray
+    hdot_raw: np.ndarray
+    bound: np.ndarray
+    comps: np.ndarray
+    mask: np.ndarray
+    inv_mh: float
 
 
 @jit

@@ -36,6 +36,7 @@ from numba.core.errors import TypingError
 from numba.extending import overload
 
 from cdsim.core import cellbody, jit, pjit
+from cdsim.core.cellbody import CellBody
 from cdsim.core.contact import local_solve, normal_update, scaled_residual, sweep_reference
 
 
@@ -317,16 +318,48 @@ def error_estimate(change, k, n, P):
 @pjit
 def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
     """One block-parallel sweep: the strip blocks of strip_blocks swept concurrently (prange), then the
-    interface contacts serially; an exact Gauss-Seidel sweep over perm. Its own parallel kernel, so that the
-    serial solve is not compiled with parallel=True (measured 0-12 % per sweep and a longer cold JIT), and
-    compiled only by a solve that is given blocks (solve). reference: as in sweep_with."""
+    interface contacts serially. Its own parallel kernel, so that the serial solve is not compiled with
+    parallel=True (measured 0-12 % per sweep and a longer cold JIT), and compiled only by a solve that is given
+    blocks (solve). reference: as in sweep_with.
+
+    Without a stress-controlled cell the blocks touch disjoint grains and this is an exact Gauss-Seidel sweep
+    over perm. With one, the cell is a body that every contact moves: each block sweeps with its own copy of
+    the cell, started from the cell's rate at the start of the sweep, so a block sees its own contacts'
+    impulses on the cell at once (Gauss-Seidel) and the other blocks' at the end of the parallel part, when
+    the copies' changes are summed into the cell in block order (Jacobi across blocks; deterministic for a
+    given thread count); the interface contacts then see the summed cell. Not the serial iterates, the same
+    fixed point."""
+    cell_on = cell.comps.shape[0] > 0
+    d = cell.hdot.shape[0]
+    raw0 = cell.hdot_raw.copy()
+    hd_b = np.empty((nblocks, d, d))
+    raw_b = np.empty((nblocks, d, d))
+    for b in range(nblocks):
+        hd_b[b] = cell.hdot
+        raw_b[b] = raw0
     for b in numba.prange(nblocks):
-        r0, r1, r2, r3 = sweep_with(dim, reference, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I, cell,
-                                    mu, relax, tangential)
+        if cell_on:
+            cb = CellBody(hd_b[b], raw_b[b], cell.bound, cell.comps, cell.mask, cell.inv_mh)
+            r0, r1, r2, r3 = sweep_with(dim, reference, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I,
+                                        cb, mu, relax, tangential)
+        else:
+            r0, r1, r2, r3 = sweep_with(dim, reference, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I,
+                                        cell, mu, relax, tangential)
         part[b, 0] = r0
         part[b, 1] = r1
         part[b, 2] = r2
         part[b, 3] = r3
+    if cell_on:
+        for b in range(nblocks):  # fixed order: deterministic
+            for c in range(cell.comps.shape[0]):
+                a = cell.comps[c, 0]
+                e = cell.comps[c, 1]
+                cell.hdot_raw[a, e] += raw_b[b, a, e] - raw0[a, e]
+        for c in range(cell.comps.shape[0]):
+            a = cell.comps[c, 0]
+            e = cell.comps[c, 1]
+            lim = cell.bound[a, e]
+            cell.hdot[a, e] = min(max(cell.hdot_raw[a, e], -lim), lim)
     dsq, dmax, sum_pn, n_pos = sweep_with(dim, reference, bstart[nblocks], bstart[nblocks + 1], 1, perm, C, v, w,
                                           inv_m, inv_I, cell, mu, relax, tangential)
     for b in range(nblocks):  # fixed order: deterministic
@@ -349,10 +382,11 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
       symmetric  None: forward sweeps in the order perm (empty: the contact order); True: alternately
                  forward and backward (symmetric Gauss-Seidel)
       bstart     None: serial; an int64 array (nblocks + 2,) of strip_blocks: the strip blocks are swept
-                 concurrently, then the interface contacts serially (sweep_blocks, forward only): every sweep
-                 is still an exact Gauss-Seidel sweep, so the iterates equal the serial ones over perm bit for
-                 bit, for any thread count (the cell must not be a body of the sweep then: the blocks would
-                 share it). part (nblocks, 4) is work space; nblocks and part are unused when bstart is None.
+                 concurrently, then the interface contacts serially (sweep_blocks, forward only): without a
+                 stress-controlled cell every sweep is still an exact Gauss-Seidel sweep, so the iterates equal
+                 the serial ones over perm bit for bit, for any thread count; with one, each block sweeps with
+                 its own copy of the cell, summed after the blocks (another iteration, the same fixed point).
+                 part (nblocks, 4) is work space; nblocks and part are unused when bstart is None.
     rule: RULE_QUAD / RULE_MAX (criterion, every sweep), RULE_ERROR (error_estimate, every
     max(1, it // ERROR_CHECK_DIV) sweeps) or RULE_RESIDUAL (contact.scaled_residual: the log's residual, after
     the first sweep and then every max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV) sweeps). Stops after at
