@@ -545,6 +545,38 @@ def capture_problems(case, st, nsteps: int, every: int = 1) -> list[Problem]:
     return cap.problems
 
 
+def sheared_problems(dim: int, n: int, friction: float, count: int, folder: Path, seed: int = 1,
+                     n_compress: int = 300, n_shear: int = 50, log=print, tile_reps: tuple | None = None):
+    """The contact problems of ``count`` steps (every other step) of a dense packing sheared at constant
+    sigma_yy: prepare's isotropic compression to P0 (cached in folder), then n_shear steps of xy shear with yy
+    stress-controlled (the cell body in the solve) and the other components fixed. Returns (problems, info:
+    coordination, packing fraction and sweeps of the last shear step). The scene of scripts/stopping_study.py,
+    scripts/solver_methods.py and tests/test_stopping_rule.py. tile_reps: the packing of n / prod(tile_reps)
+    grains compressed, tiled (tile), renumbered by bin (cdsim.renumber) and then sheared: a 10^5 problem
+    without a 10^5 compression."""
+    from cdsim.config import case_from_dict
+    from cdsim.renumber import spatially_ordered
+
+    if tile_reps:
+        base = n // int(np.prod(tile_reps))
+        _, st = prepare(base, friction, seed, folder, n_compress, 0, log=log, dim=dim)
+        st = spatially_ordered(tile(st, *tile_reps))
+        n = st.n
+    else:
+        _, st = prepare(n, friction, seed, folder, n_compress, 0, log=log, dim=dim)
+    stage = shear_stage(dim)
+    stage["control"]["yy"] = {"stress": P0}
+    case = case_from_dict(case_dict(n, friction, seed, [iso_stage(dim), stage], dim=dim))
+    st = clone(st)
+    stp = make_stepper(case, st, 1)
+    rep = None
+    for _ in range(n_shear):
+        rep = stp.step(st)
+    info = {"Z": rep.coordination if rep else math.nan, "phi": stp.packing_fraction(st),
+            "sweeps_at_default": rep.iterations if rep else 0}
+    return capture_problems(case, st, 2 * count - 1, every=2), info
+
+
 def _all_components(dim: int) -> tuple[np.ndarray, np.ndarray]:
     """(comps (ns, 2), mask (d, d)) of every upper-triangle component of the cell."""
     comps = np.array([(a, b) for a in range(dim) for b in range(a, dim)], np.int64)

@@ -29,7 +29,7 @@ from cdsim import newton, phases  # noqa: E402
 from cdsim.core.sweep import RULE_RESIDUAL  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "scripts"))
-from stopping_study import problems  # noqa: E402
+from stopping_study import grouped, medians, problems, save_table  # noqa: E402
 
 
 def run(pb, method, tol, max_it, ws, threads=2):
@@ -76,6 +76,8 @@ def main(argv=None):
     ap.add_argument("--max-it", type=int, default=50000)
     ap.add_argument("--threads", action="store_true", help="compare the serial sweep with the block-parallel "
                     "sweep on 2 threads instead (nlgs2; wall time, on a quiet machine)")
+    ap.add_argument("--tile", type=int, nargs="+", default=None, help="build N from the N / prod packing tiled "
+                    "this many times per axis (e.g. --n 100000 --tile 2 5 1), sheared 10 steps")
     ap.add_argument("--newton-max", type=int, default=5000, help="largest contact count given to Newton (its "
                     "sparse factorisations grow faster than N)")
     ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "bench_cache")
@@ -86,7 +88,8 @@ def main(argv=None):
     for dim in a.dim:
         for n in a.n:
             for mu in a.friction:
-                pbs, info = problems(dim, n, mu, a.problems, a.cache)
+                reps = tuple(a.tile[:dim]) if a.tile else None
+                pbs, info = problems(dim, n, mu, a.problems, a.cache, tile_reps=reps, n_shear=10 if reps else 50)
                 print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}", flush=True)
                 for ip, pb in enumerate(pbs):
                     ws = phases.APGDWork(dim, pb.n, pb.v0.shape[0])
@@ -129,22 +132,19 @@ def main(argv=None):
 
 def write_table(out, rows):
     """Medians over the problems of each (d, mu, residual, N, method)."""
-    keys = sorted({(r["dim"], r["mu"], r["target"], r["N"], r["method"]) for r in rows},
-                  key=lambda k: (k[0], k[1], -k[2], k[3], ("nlgs", "nlgs2", "apgd", "newton").index(k[4])))
     lines = ["| d | mu | residual | N | method | iterations | CPU s | wall s | speed-up vs nlgs | impulse error | "
              "stress vs nlgs / p |", "|" + "---|" * 11]
-    for k in keys:
-        g = [r for r in rows if (r["dim"], r["mu"], r["target"], r["N"], r["method"]) == k]
-        med = {c: float(np.median([r.get(c, np.nan) for r in g]))
-               for c in ("iterations", "cpu_s", "wall_s", "speedup", "stress_diff")}
+    order = ("nlgs", "nlgs2", "apgd", "newton")
+    for k, g in grouped(rows, ("dim", "mu", "target", "N", "method"),
+                        lambda k: (k[0], k[1], -k[2], k[3], order.index(k[4]))):
+        med = medians(g, ("iterations", "cpu_s", "wall_s", "speedup", "stress_diff"))
         capped = sum(not r["converged"] for r in g)
         err = f"{np.median([r['err_l2'] for r in g]):.1e}" if "err_l2" in g[0] else "–"
         lines.append(f"| {k[0]} | {k[1]:g} | {k[2]:.0e} | {k[3]} | {k[4]} | {med['iterations']:.0f}"
                      f"{f' ({capped} capped)' if capped else ''} | {med['cpu_s']:.3f} | {med['wall_s']:.3f} | "
                      f"{med['speedup']:.2f} | {err} | "
                      f"{med['stress_diff']:.1e} |")
-    (out / "table.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    save_table(out, lines)
 
 
 if __name__ == "__main__":

@@ -31,21 +31,29 @@ sys.path.insert(0, str(ROOT))
 
 from cdsim import bench_speed as bs  # noqa: E402
 from cdsim import phases  # noqa: E402
-from cdsim.config import case_from_dict  # noqa: E402
 from cdsim.core.sweep import RULES  # noqa: E402
 
 
-def problems(dim, n, mu, count, cache):
-    _, st = bs.prepare(n, mu, 1, cache, 300, 0, dim=dim)
-    stage = bs.shear_stage(dim)
-    stage["control"]["yy"] = {"stress": bs.P0}
-    case = case_from_dict(bs.case_dict(n, mu, 1, [bs.iso_stage(dim), stage], dim=dim))
-    st = bs.clone(st)
-    stp = bs.make_stepper(case, st, 1)
-    for _ in range(50):
-        rep = stp.step(st)
-    info = {"Z": rep.coordination, "phi": stp.packing_fraction(st), "sweeps_at_default": rep.iterations}
-    return bs.capture_problems(case, st, 2 * count - 1, every=2), info
+def problems(dim, n, mu, count, cache, tile_reps=None, n_shear=50):
+    return bs.sheared_problems(dim, n, mu, count, cache, tile_reps=tile_reps, n_shear=n_shear)
+
+
+def grouped(rows, fields, order):
+    """(key, rows) for every distinct tuple of the fields, keys sorted by order(key)."""
+    keys = sorted({tuple(r[f] for f in fields) for r in rows}, key=order)
+    for k in keys:
+        yield k, [r for r in rows if tuple(r[f] for f in fields) == k]
+
+
+def medians(group, cols):
+    """The median of each column over a group of rows (nan where a row lacks it)."""
+    return {c: float(np.median([r.get(c, np.nan) for r in group])) for c in cols}
+
+
+def save_table(out, lines):
+    """Write the markdown table lines to out/table.md and print them."""
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
 
 
 def solve(pb, rule, tol, max_it):
@@ -114,14 +122,10 @@ def main(argv=None):
 def write_table(out, rows):
     """Median over the problems of each (d, N, mu, rule, tol). A solve that ran as many sweeps as the reference
     (both capped) has no error to report: its row says so."""
-    keys = sorted({(r["dim"], r["N"], r["mu"], r["rule"], r["tol"]) for r in rows},
-                  key=lambda k: (k[0], k[2], k[3], -k[4], k[1]))
     lines = ["| d | mu | rule | tolerance | N | impulse error L2 | max | stress error / p | sweeps | CPU s | "
              "residual | reference |", "|" + "---|" * 12]
-    for k in keys:
-        g = [r for r in rows if (r["dim"], r["N"], r["mu"], r["rule"], r["tol"]) == k]
-        med = {c: float(np.median([r[c] for r in g])) for c in ("err_l2", "err_max", "err_stress", "sweeps",
-                                                                  "cpu_s", "residual", "ref_estimate")}
+    for k, g in grouped(rows, ("dim", "N", "mu", "rule", "tol"), lambda k: (k[0], k[2], k[3], -k[4], k[1])):
+        med = medians(g, ("err_l2", "err_max", "err_stress", "sweeps", "cpu_s", "residual", "ref_estimate"))
         unconv = sum(not r["converged"] for r in g)
         if all(r["sweeps"] >= r["ref_sweeps"] for r in g):
             # the solve ran as long as the reference: no independent error to report
@@ -133,8 +137,7 @@ def write_table(out, rows):
                      f"{med['err_max']:.2e} | {med['err_stress']:.2e} | {med['sweeps']:.0f}"
                      f"{' (' + str(unconv) + ' capped)' if unconv else ''} | {med['cpu_s']:.2f} | "
                      f"{med['residual']:.1e} | est. {med['ref_estimate']:.0e} |")
-    (out / "table.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    save_table(out, lines)
 
 
 if __name__ == "__main__":

@@ -137,16 +137,25 @@ def test_error_estimate_on_sequences():
     assert error_estimate(np.ones(3), 3, 4, P) == np.inf   # fewer sweeps than the window
 
 
+def solve_with(method, pb, mu, tol, max_it):
+    """(iterations, converged, residual, Work) of APGD or Newton on a copy of pb."""
+    from cdsim import newton
+
+    wk = bs.Work(pb)
+    solver = phases.solve_apgd if method == "apgd" else newton.solve
+    it, conv, res = solver(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, mu, tol, 1, max_it)
+    return it, conv, res, wk
+
+
+@pytest.mark.parametrize("method", ["apgd", "newton"])
 @pytest.mark.parametrize("n", SIZES)
-def test_apgd_reaches_the_qp_solution(problems, n):
-    """APGD (cdsim/core/apgd.py) on the frictionless problem: its solution equals the QP solution to 1e-8."""
+def test_apgd_and_newton_reach_the_qp_solution(problems, n, method):
+    """APGD (cdsim/core/apgd.py) and semismooth Newton (cdsim/newton.py) on the frictionless problem: their
+    solution equals the QP solution to 1e-8."""
     for pb in problems[n]:
         W, q, r0 = normal_problem(pb)
         r_qp, _ = qp_solution(W, q, r0)
-        wk = bs.Work(pb)
-        it, conv, res = phases.solve_apgd(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, 0.0, 1e-13, 1,
-                                          200000)
-        print(n, it, res)
+        it, conv, res, wk = solve_with(method, pb, 0.0, 1e-13, 200000 if method == "apgd" else 100)
         assert conv
         assert np.linalg.norm(wk.C.P[:, 0] - r_qp) <= 1e-8 * np.linalg.norm(r_qp)
 
@@ -154,21 +163,12 @@ def test_apgd_reaches_the_qp_solution(problems, n):
 @pytest.fixture(scope="module")
 def problems_cell(tmp_path_factory):
     """Frictionless and frictional problems with the cell in the sweep (sigma_yy controlled), 2D and 3D."""
-    from cdsim.config import case_from_dict
-
     folder = tmp_path_factory.mktemp("packings_cell")
     out = {}
     for dim, n in ((2, 300), (3, 200)):
         for mu in (0.0, 0.5):
-            _, st = bs.prepare(n, mu, 5, folder, 60, 0, log=lambda *a: None, dim=dim)
-            stage = bs.shear_stage(dim)
-            stage["control"]["yy"] = {"stress": bs.P0}
-            case = case_from_dict(bs.case_dict(n, mu, 5, [bs.iso_stage(dim), stage], dim=dim))
-            st = bs.clone(st)
-            stp = bs.make_stepper(case, st, 1)
-            for _ in range(10):
-                stp.step(st)
-            out[dim, mu] = bs.capture_problems(case, st, 3, every=2)
+            out[dim, mu], _ = bs.sheared_problems(dim, n, mu, 2, folder, seed=5, n_compress=60, n_shear=10,
+                                                  log=lambda *a: None)
     return out
 
 
@@ -184,9 +184,7 @@ def test_apgd_and_gauss_seidel_agree_with_the_cell_in_the_sweep(problems_cell, d
     give the same impulses (1e-7 relative) and the same cell rate; each reaches the residual it reports."""
     for pb in problems_cell[dim, 0.0]:
         assert pb.cell.comps.shape[0] > 0
-        wa = bs.Work(pb)
-        it_a, conv_a, res_a = phases.solve_apgd(pb.n, wa.C, wa.v, wa.w, pb.inv_m, pb.inv_I, wa.cell, 0.0, 1e-12, 1,
-                                                100000)
+        it_a, conv_a, res_a, wa = solve_with("apgd", pb, 0.0, 1e-12, 100000)
         assert conv_a and _residual(pb, wa) < 2e-12
         it_g, conv_g, est, p = gs(pb, 1e-10, RULE_ERROR)
         assert conv_g
@@ -195,10 +193,7 @@ def test_apgd_and_gauss_seidel_agree_with_the_cell_in_the_sweep(problems_cell, d
         phases.solve(pb.n, wg.C, wg.v, wg.w, pb.inv_m, pb.inv_I, wg.cell, 0.0, 1e-10, 1, 400000, RULE_ERROR, 1.0,
                      False)
         assert np.allclose(wa.cell.hdot, wg.cell.hdot, rtol=0, atol=1e-7 * np.abs(wg.cell.hdot).max())
-        from cdsim import newton
-
-        wn = bs.Work(pb)
-        it_n, conv_n, res_n = newton.solve(pb.n, wn.C, wn.v, wn.w, pb.inv_m, pb.inv_I, wn.cell, 0.0, 1e-12, 1, 100)
+        it_n, conv_n, res_n, wn = solve_with("newton", pb, 0.0, 1e-12, 100)
         assert conv_n and _residual(pb, wn) < 2e-12
         assert np.linalg.norm(wn.C.P[:, 0] - p) <= 1e-7 * np.linalg.norm(p)
         assert np.allclose(wn.cell.hdot, wg.cell.hdot, rtol=0, atol=1e-7 * np.abs(wg.cell.hdot).max())
@@ -229,32 +224,11 @@ def test_residual_rule_and_apgd_reach_the_residual_they_claim(problems_cell, dim
                     first = k
                     break
             assert first is not None and it <= first + max(8, first // 10) + 1
-            wa = bs.Work(pb)
-            it_a, conv_a, res_a = phases.solve_apgd(pb.n, wa.C, wa.v, wa.w, pb.inv_m, pb.inv_I, wa.cell, wa.mu, tol, 1,
-                                                    100000)
+            it_a, conv_a, res_a, wa = solve_with("apgd", pb, pb.mu, tol, 100000)
             assert conv_a and res_a < tol and abs(_residual(pb, wa) - res_a) <= 1e-9 * tol
             if mu == 0.0:   # Newton is offered for frictionless scenes only (config: solver.method)
-                from cdsim import newton
-
-                wn = bs.Work(pb)
-                it_n, conv_n, res_n = newton.solve(pb.n, wn.C, wn.v, wn.w, pb.inv_m, pb.inv_I, wn.cell, 0.0, tol, 1,
-                                                   200)
+                it_n, conv_n, res_n, wn = solve_with("newton", pb, 0.0, tol, 200)
                 assert conv_n and res_n < tol and abs(_residual(pb, wn) - res_n) <= 1e-6 * tol
-
-
-@pytest.mark.parametrize("n", SIZES)
-def test_newton_reaches_the_qp_solution(problems, n):
-    """Semismooth Newton (cdsim/newton.py) on the frictionless problem: the QP solution to 1e-8."""
-    from cdsim import newton
-
-    for pb in problems[n]:
-        W, q, r0 = normal_problem(pb)
-        r_qp, _ = qp_solution(W, q, r0)
-        wk = bs.Work(pb)
-        it, conv, res = newton.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, 0.0, 1e-13, 1, 100)
-        print(n, it, res)
-        assert conv
-        assert np.linalg.norm(wk.C.P[:, 0] - r_qp) <= 1e-8 * np.linalg.norm(r_qp)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
