@@ -48,8 +48,8 @@ def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, m
     """Nonlinear Gauss-Seidel (cdsim/core/sweep.py). order: a contact permutation (default: the contact order);
     blocks: (bstart, nblocks, part) of sweep.strip_blocks for the strip-parallel sweep (nblocks > 1; one block
     is the serial sweep over order); kernel: the sweep kernel, None or d the d-specialised one, 0 the generic
-    reference sweep. rule: the stopping rule, sweep.RULE_QUAD / RULE_MAX / RULE_ERROR (a bool is the older
-    use_max: False quad, True max). apgd_work: an APGDWork selects the accelerated projected gradient instead
+    reference sweep. rule: the stopping rule, sweep.RULE_QUAD / RULE_MAX / RULE_ERROR / RULE_RESIDUAL (a bool is
+    the older use_max: False quad, True max). apgd_work: an APGDWork selects the accelerated projected gradient instead
     (solve_apgd: rule must be RULE_RESIDUAL; order, symmetric, blocks, kernel, relax unused); newton=True the
     semismooth Newton method (cdsim/newton.py, same conditions). Returns
     (iterations, converged, the rule's last value).
@@ -82,8 +82,8 @@ def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, m
 
 
 class APGDWork:
-    """The work space of solve_apgd for up to ``capacity`` contacts and n grains, and the Lipschitz estimate it
-    carries from step to step (the operator changes little between steps: its first backtracking is short)."""
+    """The work space of solve_apgd for up to ``capacity`` contacts and n grains (lip: the Lipschitz estimate of
+    the solve, reset at every solve so that a step depends on the state alone: a resumed run stays bitwise)."""
 
     def __init__(self, dim: int, capacity: int, n_grains: int):
         self.work = np.zeros((7, capacity, dim))
@@ -104,6 +104,7 @@ def solve_apgd(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_
     d = v.shape[1]
     if ws is None or not ws.fits(max(n, 1), v.shape[0]):
         ws = APGDWork(d, max(n, 1), v.shape[0])
+    ws.lip[0] = 0.0
     scratch = CellBody(np.zeros((d, d)), np.zeros((d, d)), np.full((d, d), np.inf), cell.comps, cell.mask,
                        float(cell.inv_mh))
     return apgd.solve(contact.DIM[d], n, C, v, w, inv_m, inv_I, cell, scratch, float(mu), float(tol), int(min_it),

@@ -200,10 +200,7 @@ class Stepper:
                                         self.tol, self.min_it, self.max_it, self.rule, newton=True)
         elif self.method == "apgd":
             if self.apgd_work is None or not self.apgd_work.fits(C.capacity, st.n):
-                lip = self.apgd_work.lip.copy() if self.apgd_work is not None else None
                 self.apgd_work = cpu_phases.APGDWork(d, C.capacity, st.n)
-                if lip is not None:
-                    self.apgd_work.lip[:] = lip
             iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
                                         self.tol, self.min_it, self.max_it, self.rule, apgd_work=self.apgd_work)
         else:

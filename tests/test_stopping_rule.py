@@ -265,3 +265,19 @@ def test_block_parallel_sweep_with_the_cell_reaches_the_serial_solution(problems
                     assert res < tol and abs(_residual(pb, wk) - res) <= 1e-12
     finally:
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+
+
+def test_apgd_step_depends_on_its_problem_only(problems_cell):
+    """A Stepper reuses its APGD work space from step to step; the solve must not carry anything over (a resumed
+    run starts with a fresh one): a problem solved with a work space that just solved another problem gives
+    bit for bit what a fresh work space gives."""
+    pa, pb = problems_cell[2, 0.5][0], problems_cell[2, 0.5][1]
+    ws = phases.APGDWork(2, max(pa.n, pb.n), pa.v0.shape[0])
+    fresh = bs.Work(pb)
+    phases.solve_apgd(pb.n, fresh.C, fresh.v, fresh.w, pb.inv_m, pb.inv_I, fresh.cell, pb.mu, 1e-5, 1, 5000)
+    other = bs.Work(pa)
+    phases.solve_apgd(pa.n, other.C, other.v, other.w, pa.inv_m, pa.inv_I, other.cell, pa.mu, 1e-5, 1, 5000, ws)
+    reused = bs.Work(pb)
+    phases.solve_apgd(pb.n, reused.C, reused.v, reused.w, pb.inv_m, pb.inv_I, reused.cell, pb.mu, 1e-5, 1, 5000, ws)
+    assert np.array_equal(fresh.C.P, reused.C.P) and np.array_equal(fresh.v, reused.v)
+    assert np.array_equal(fresh.cell.hdot, reused.cell.hdot)

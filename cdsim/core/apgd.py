@@ -125,9 +125,10 @@ def _de_saxce(dim, n, u, mu, sd):
 @jit
 def solve(dim, n, C, v, w, inv_m, inv_I, cell, scratch, mu, tol, min_it, max_it, work, dv, dw, lip, sd, s_every):
     """APGD to residual < tol (module docstring): mutates C.P, v, w, cell.hdot(_raw), work, dv, dw, scratch,
-    lip[0] (the Lipschitz estimate, kept across steps by the caller). C.P: the warm start on entry (already
-    applied to v, w, cell), the solution on exit. work (7, >= n, d), dv (N, d), dw (N, 3): work space;
-    scratch: a CellBody like cell with zeroed rates and an infinite bound. Returns (iterations, converged,
+    lip[0] (the Lipschitz estimate: its start on entry, 0 meaning 1; its last value on exit), sd. C.P: the warm
+    start on entry (already applied to v, w, cell), the solution on exit. work (7, >= n, d), dv (N, d),
+    dw (N, 3), sd (>= n,): work space; scratch: a CellBody like cell with zeroed rates and an infinite bound;
+    s_every: iterations between updates of the De Saxce term. Returns (iterations, converged,
     residual)."""
     d = len(dim)
     if n == 0:
