@@ -86,7 +86,7 @@ class APGDWork:
     the solve, reset at every solve so that a step depends on the state alone: a resumed run stays bitwise)."""
 
     def __init__(self, dim: int, capacity: int, n_grains: int):
-        self.work = np.zeros((7, capacity, dim))
+        self.work = np.zeros((6, capacity, dim))
         self.dv = np.zeros((n_grains, dim))
         self.dw = np.zeros((n_grains, 3))
         self.lip = np.zeros(1)

@@ -37,8 +37,8 @@ import numpy as np
 from cdsim.core import cellbody, jit
 from cdsim.core.contact import apply_impulse, cone_projection, law_residual_sq, relative_velocity
 
-#: rows of the work array (7, cap, d)
-_GAM, _GNEW, _Y, _UG, _UY, _UN, _Q = range(7)
+#: rows of the work array (6, cap, d)
+_GAM, _GNEW, _Y, _UG, _UY, _UN = range(6)
 
 
 @jit
@@ -126,7 +126,7 @@ def _de_saxce(dim, n, u, mu, sd):
 def solve(dim, n, C, v, w, inv_m, inv_I, cell, scratch, mu, tol, min_it, max_it, work, dv, dw, lip, sd, s_every):
     """APGD to residual < tol (module docstring): mutates C.P, v, w, cell.hdot(_raw), work, dv, dw, scratch,
     lip[0] (the Lipschitz estimate: its start on entry, 0 meaning 1; its last value on exit), sd. C.P: the warm
-    start on entry (already applied to v, w, cell), the solution on exit. work (7, >= n, d), dv (N, d),
+    start on entry (already applied to v, w, cell), the solution on exit. work (6, >= n, d), dv (N, d),
     dw (N, 3), sd (>= n,): work space; scratch: a CellBody like cell with zeroed rates and an infinite bound;
     s_every: iterations between updates of the De Saxce term. Returns (iterations, converged,
     residual)."""
@@ -139,17 +139,14 @@ def solve(dim, n, C, v, w, inv_m, inv_I, cell, scratch, mu, tol, min_it, max_it,
     ug = work[_UG]
     uy = work[_UY]
     un = work[_UN]
-    q = work[_Q]
     for k in range(n):
         for r in range(d):
             gam[k, r] = C.P[k, r]
             y[k, r] = C.P[k, r]
-    # u(r0) from the bodies, q = u(r0) - W r0
+    # u at the warm start, from the bodies; later u's follow by linearity (one application of W per iteration)
     law_velocities(dim, n, C, v, w, cell.hdot, ug)
-    apply_w(dim, n, C, gam, q, dv, dw, inv_m, inv_I, scratch)
     for k in range(n):
         for r in range(d):
-            q[k, r] = ug[k, r] - q[k, r]
             uy[k, r] = ug[k, r]
     L = lip[0] if lip[0] > 0.0 else 1.0
     theta = 1.0
