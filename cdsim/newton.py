@@ -76,8 +76,6 @@ def _phi(r, u, rho, mu, d):
 
 def _projection_jacobian(pos, stick, scale, xt, at, mu, d, n):
     """P as a sparse block-diagonal (n d, n d) matrix (module doc)."""
-    import scipy.sparse as sps
-
     blocks = np.zeros((n, d, d))
     blocks[:, 0, 0] = pos
     if d > 1 and mu != 0.0:
@@ -86,10 +84,11 @@ def _projection_jacobian(pos, stick, scale, xt, at, mu, d, n):
         slip_tt = scale[:, None, None] * (eye[None] - e[:, :, None] * e[:, None, :])
         blocks[:, 1:, 1:] = np.where(stick[:, None, None], eye[None], slip_tt)
         blocks[:, 1:, 0] = np.where((~stick & pos)[:, None], mu * e, 0.0)
-    return sps.block_diag(list(blocks), format="csr") if n < 64 else _block_diag(blocks)
+    return _block_diag(blocks)
 
 
 def _block_diag(blocks):
+    """The (n d, n d) CSR block-diagonal matrix of blocks (n, d, d), built from triplets in one call."""
     import scipy.sparse as sps
 
     n, d, _ = blocks.shape

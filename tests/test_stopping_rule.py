@@ -61,10 +61,16 @@ def normal_problem(pb):
     return prob["W"].tocsr()[sel][:, sel], prob["q"][sel], prob["r0"][sel]
 
 
-def gs(pb, tol, rule, max_it=400000):
+def gs_work(pb, tol, rule, max_it=400000):
+    """(iterations, converged, rule value, Work) of frictionless Gauss-Seidel on a copy of pb."""
     wk = bs.Work(pb)
     it, conv, est = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, 0.0, tol, 1, max_it, rule,
                                  1.0, False)
+    return it, conv, est, wk
+
+
+def gs(pb, tol, rule, max_it=400000):
+    it, conv, est, wk = gs_work(pb, tol, rule, max_it)
     return it, conv, est, wk.C.P[:, 0].copy()
 
 
@@ -186,12 +192,10 @@ def test_apgd_and_gauss_seidel_agree_with_the_cell_in_the_sweep(problems_cell, d
         assert pb.cell.comps.shape[0] > 0
         it_a, conv_a, res_a, wa = solve_with("apgd", pb, 0.0, 1e-12, 100000)
         assert conv_a and _residual(pb, wa) < 2e-12
-        it_g, conv_g, est, p = gs(pb, 1e-10, RULE_ERROR)
+        it_g, conv_g, est, wg = gs_work(pb, 1e-10, RULE_ERROR)
         assert conv_g
+        p = wg.C.P[:, 0]
         assert np.linalg.norm(wa.C.P[:, 0] - p) <= 1e-7 * np.linalg.norm(p)
-        wg = bs.Work(pb)
-        phases.solve(pb.n, wg.C, wg.v, wg.w, pb.inv_m, pb.inv_I, wg.cell, 0.0, 1e-10, 1, 400000, RULE_ERROR, 1.0,
-                     False)
         assert np.allclose(wa.cell.hdot, wg.cell.hdot, rtol=0, atol=1e-7 * np.abs(wg.cell.hdot).max())
         it_n, conv_n, res_n, wn = solve_with("newton", pb, 0.0, 1e-12, 100)
         assert conv_n and _residual(pb, wn) < 2e-12
@@ -256,9 +260,7 @@ def test_block_parallel_sweep_with_the_cell_reaches_the_serial_solution(problems
                                              blocks=(bstart, 2, np.zeros((2, 4))))
                 assert conv
                 if mu == 0.0:
-                    wg = bs.Work(pb)
-                    phases.solve(pb.n, wg.C, wg.v, wg.w, pb.inv_m, pb.inv_I, wg.cell, 0.0, 1e-9, 1, 400000,
-                                 RULE_ERROR, 1.0, False)
+                    wg = gs_work(pb, 1e-9, RULE_ERROR)[3]
                     assert np.linalg.norm(wk.C.P[:, 0] - wg.C.P[:, 0]) <= 1e-7 * np.linalg.norm(wg.C.P[:, 0])
                     assert np.allclose(wk.cell.hdot, wg.cell.hdot, rtol=0, atol=1e-7 * np.abs(wg.cell.hdot).max())
                 else:

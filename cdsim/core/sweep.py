@@ -331,10 +331,12 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
     fixed point."""
     cell_on = cell.comps.shape[0] > 0
     d = cell.hdot.shape[0]
-    raw0 = cell.hdot_raw.copy()
-    hd_b = np.empty((nblocks, d, d))
-    raw_b = np.empty((nblocks, d, d))
-    for b in range(nblocks):
+    # the strips' copies of the cell, only when it is a body of the sweep (no allocation per sweep otherwise)
+    nc = nblocks if cell_on else 0
+    raw0 = cell.hdot_raw.copy() if cell_on else cell.hdot_raw
+    hd_b = np.empty((nc, d, d))
+    raw_b = np.empty((nc, d, d))
+    for b in range(nc):
         hd_b[b] = cell.hdot
         raw_b[b] = raw0
     for b in numba.prange(nblocks):
