@@ -216,14 +216,15 @@ def run_yade(exe: str, gas: dict, a, out: Path) -> dict:
     prefix = out / f"yade_N{gas['n']}"
     args = [f"GAS={gas['path']}", f"OUT={prefix}", "INERTIAL=" + ",".join(repr(i) for i in a.inertial),
             f"GAMMA={a.gamma}", f"KAPPA={a.kappa}", f"EN={a.en}", f"MU={MU}", f"RHO={RHO}", f"P0={P0}",
-            f"LATERAL={a.lateral}", f"DG={DG}", f"DT_FACTOR={a.dt_factor}"]
+            f"LATERAL={a.lateral}", f"DG={DG}", f"DT_FACTOR={a.dt_factor}", "SAVE=1"]
     cmd = nice_prefix(a.nice) + [exe, "-n", "-x", "-j1", str(YADE_SCRIPT)] + args
     log = out / f"yade_N{gas['n']}.log"
-    for old in out.glob(f"{prefix.name}_*.json"):     # never read a previous run's results
-        old.unlink()
+    if not a.resume_yade:   # resumed: yade_shear3d.py keeps finished shears and goes on from the checkpoints
+        for old in [*out.glob(f"{prefix.name}_*.json"), *out.glob(f"{prefix.name}_*.yade.gz")]:
+            old.unlink()        # never read a previous run's results or checkpoints
     print(f"[yade N={gas['n']}] {' '.join(cmd)}\n            log: {log}", flush=True)
     t0 = time.time()
-    with open(log, "w") as f:
+    with open(log, "a" if a.resume_yade else "w") as f:
         try:
             r = subprocess.run(cmd, env=dict(os.environ, **ONE_CORE), stdout=f, stderr=subprocess.STDOUT, cwd=out,
                                timeout=a.timeout or None)
@@ -567,6 +568,9 @@ def parse(argv):
     ap.add_argument("--yade-from", type=Path, default=None,
                     help="read the YADE results of an earlier run of this script from this folder instead of running "
                          "YADE (its gas file must be byte-identical to this run's)")
+    ap.add_argument("--resume-yade", action="store_true",
+                    help="go on from the checkpoints of a killed YADE run in --out (the compressed scene and the "
+                         "shear's last checkpoint, written every 10 minutes) instead of starting afresh")
     ap.add_argument("--no-install", action="store_true", help="do not apt-get install yade when it is missing")
     ap.add_argument("--no-probe", action="store_true", help="skip the two-sphere image-velocity probe")
     ap.add_argument("--seed", type=int, default=1)

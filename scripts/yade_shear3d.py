@@ -41,6 +41,12 @@ MODE=run
   Z without rattlers (grains with < RATTLER_MIN force-bearing contacts with non-rattlers, removed
   iteratively: cdsim.post.analyze's rule). Writes OUT_I<I>.json per shear (series + summary) and
   OUT_compression.json. The time spent in the Python callbacks (controller, sampling) is reported too.
+  SAVE=1: checkpoints, so that a killed run goes on where it stopped when started again with the same
+  parameters: the compressed scene (OUT_compressed.yade.gz, O.save) and, every SAVE_WALL seconds of the
+  shear, the scene with the sampler's and the controller's state (OUT_I<I>_shear.yade.gz + .json). A
+  resumed shear adds the CPU and wall time of the earlier segments; the time spent saving is booked with
+  the sampling time (left out of the per-unit-strain figures). Resuming is not bitwise (O.load rebuilds the
+  collider's lists) but it is the same dynamics.
 
 MODE=probe
   Two-sphere probes under a pure velGrad[0,1] shear, no other motion: one pair touching ACROSS the y
@@ -82,7 +88,8 @@ PARAMS = dict(MODE='run', GAS='', OUT='yade3d', P0='1e4', KAPPA='1e4', KS_KN='0.
               COMP_INERTIAL='5e-3', MAX_COMP_TIME='1.0', CTRL_EVERY='10', CTRL_ALPHA='0.1', SHEAR_ALPHA='0.2',
               CTRL_TI='3', SHEAR_RATE_MAX='2',
               DAMP_COMP='0.4', CHK_EVERY='10', HOLD='5', STRESS_TOL='0.005', KIN_TOL='1e-7',
-              DG='0.001', ZEVERY='5', RATTLER_MIN='2', VERLET='0.1', PRINT_EVERY='100')
+              DG='0.001', ZEVERY='5', RATTLER_MIN='2', VERLET='0.1', PRINT_EVERY='100', SAVE='0',
+              SAVE_WALL='600')
 
 
 def parse_params():
@@ -436,11 +443,79 @@ def sample():
         stage['k'] += 1
         stage['next'] += float(P['DG'])
         stage['cpu'] += time.time() - ts
+        if stage['save'] and time.time() - stage['last_save'] > float(P['SAVE_WALL']) and g < stage['gamma_end']:
+            save_shear()
     if g >= stage['gamma_end']:
         O.pause()
 
 
+def shear_files(I):
+    return f'{P["OUT"]}_I{I:g}_shear.yade.gz', f'{P["OUT"]}_I{I:g}_shear.json'
+
+
+def save_shear():
+    """Checkpoint of a running shear: the scene (O.save) and this script's state (stage, ctl), written to
+    temporary names and renamed, so that a kill during the save leaves the previous checkpoint."""
+    ts = time.time()
+    scene, state = shear_files(stage['I'])
+    O.save(scene + '.tmp.yade.gz')
+    keep = {k: v for k, v in stage.items() if k not in ('sample', 'h0inv', 'c0', 't0')}
+    keep.update(h0inv=stage['h0inv'].tolist(), cpu_done=stage['cpu_prev'] + time.process_time() - stage['c0'],
+                wall_done=ts - stage['t0'], iter=O.iter)
+    c = dict(ctl)
+    c['off'] = [[ctl['off'][i, j] for j in range(3)] for i in range(3)]
+    c['mask'] = list(ctl['mask'])
+    with open(state + '.tmp', 'w') as f:
+        json.dump(dict(stage=keep, ctl=c), f)
+    os.replace(scene + '.tmp.yade.gz', scene)
+    os.replace(state + '.tmp', state)
+    stage['last_save'] = time.time()
+    stage['cpu'] += stage['last_save'] - ts
+    print(f'  checkpoint at gamma={gamma_now():.4f} ({stage["last_save"] - ts:.1f} s)', flush=True)
+
+
+def resume_shear(sm, I):
+    """The shear's checkpoint, loaded (True), or False when there is none."""
+    scene, state = shear_files(I)
+    if not (P['SAVE'] == '1' and os.path.exists(scene) and os.path.exists(state)):
+        return False
+    with open(state) as f:
+        d = json.load(f)
+    O.load(scene)
+    st, c = d['stage'], d['ctl']
+    stage.clear()
+    stage.update(st)
+    stage.update(sample=sm, h0inv=np.array(st['h0inv']), cpu_prev=st['cpu_done'], wall_prev=st['wall_done'])
+    c['off'] = Matrix3(*[v for row in c['off'] for v in row])
+    c['mask'] = tuple(c['mask'])
+    ctl.update(c)
+    print(f'  resumed the I={I:g} shear at gamma={gamma_now():.4f} (step {O.iter - stage["it0"]}, '
+          f'{stage["cpu_prev"]:.0f} s of CPU before)', flush=True)
+    return True
+
+
 def shear(sm, I, comp):
+    if P['SAVE'] == '1' and os.path.exists(f'{P["OUT"]}_I{I:g}.json'):
+        print(f'shear I={I:g}: finished before ({P["OUT"]}_I{I:g}.json), not rerun', flush=True)
+        return
+    if resume_shear(sm, I):
+        gdot = I / sm.t_i
+        lateral = P['LATERAL']
+        mask = ctl['mask']
+    else:
+        gdot, lateral, mask = start_shear(sm, I)
+    stage.update(save=P['SAVE'] == '1', last_save=time.time())
+    stage['t0'] = time.time() - stage['wall_prev']
+    stage['c0'] = time.process_time()
+    O.run()
+    O.wait()
+    t_shear = time.time() - stage['t0']
+    c_shear = stage['cpu_prev'] + time.process_time() - stage['c0']
+    shear_finish(sm, I, comp, gdot, lateral, t_shear, c_shear)
+
+
+def start_shear(sm, I):
+    """The shear stage set up from the compressed state: (gdot, lateral, mask)."""
     O.loadTmp('compressed')
     # keep the loaded engines: the NewtonIntegrator keeps its prevVelGrad, so only the CHANGE of velGrad
     # below kicks the grains (a fresh integrator would add the whole velGrad field once more)
@@ -465,12 +540,12 @@ def shear(sm, I, comp):
                  gamma_end=float(P['GAMMA']), it0=O.iter)
     every = max(10, int(0.1 * dg / (gdot * O.dt)))    # look 10 times per sample interval
     O.engines = O.engines + [PyRunner(command='sample()', iterPeriod=every, label='sampler')]
-    stage['t0'] = time.time()
-    c0 = time.process_time()      # CPU time of this process: robust to other jobs on the machine
-    O.run()
-    O.wait()
-    t_shear = time.time() - stage['t0']
-    c_shear = time.process_time() - c0
+    # CPU time of this process (robust to other jobs on the machine), and of earlier segments when resumed
+    stage.update(cpu_prev=0.0, wall_prev=0.0)
+    return gdot, lateral, mask
+
+
+def shear_finish(sm, I, comp, gdot, lateral, t_shear, c_shear):
     steps = O.iter - stage['it0']
     g_end = gamma_now()
     summ = dict(code='yade', N=sm.n, inertial=I, gdot=gdot, lateral=lateral, gamma_end=g_end, steps=steps,
@@ -489,11 +564,24 @@ def shear(sm, I, comp):
     with open(out, 'w') as f:
         json.dump(dict(summary=summ, series=stage['series'], params=P), f)
     print('WROTE', out, flush=True)
+    for f in shear_files(I):
+        if os.path.exists(f):
+            os.remove(f)
 
 
 def run():
     sm = Sample(P['GAS'])
-    comp = compress(sm)
+    scene, state = P['OUT'] + '_compressed.yade.gz', P['OUT'] + '_compression.json'
+    if P['SAVE'] == '1' and os.path.exists(scene) and os.path.exists(state):
+        O.load(scene)
+        with open(state) as f:
+            comp = json.load(f)['compression']
+        print(f'compressed state loaded from {scene} (phi={sm.phi():.4f})', flush=True)
+    else:
+        comp = compress(sm)
+        if P['SAVE'] == '1':
+            O.save(scene + '.tmp.yade.gz')
+            os.replace(scene + '.tmp.yade.gz', scene)
     O.saveTmp('compressed')
     for I in [float(v) for v in P['INERTIAL'].split(',') if v.strip()]:
         shear(sm, I, comp)
