@@ -251,6 +251,12 @@ class Solver(_Model):
         "auto", description="overlap allowance, fraction of the mean diameter: deeper overlaps are pulled back; "
                             "auto = max(1e-4, tolerance)"
     )
+    overlap_correction: Literal["velocity", "position"] = Field(
+        "velocity", description="how an overlap deeper than the allowance is removed: velocity = a separation "
+                                "velocity in the contact law (it stays in the grains as kinetic energy); position = "
+                                "split impulse, a position-level correction that changes no velocity "
+                                "(cdsim/core/correction.py)"
+    )
 
     @model_validator(mode="after")
     def _iters(self):

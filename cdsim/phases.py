@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cdsim.core import apgd, contact, integrate, sweep
+from cdsim.core import apgd, contact, correction, integrate, sweep
 from cdsim.core.cellbody import clip_cell_rate
 from cdsim.state import CellBody, Contacts, PairList
 
@@ -124,6 +124,51 @@ def integrate_positions(s, v, hinv_new, dt, wraps, image, disp, pairs: PairList)
     """s <- s + dt h(t+dt)^-1 v (seed eqs. 70-71, cdsim/core/integrate.py), wrapped; pair shifts follow."""
     if integrate.advance_positions(s, v, hinv_new, dt, wraps, image, disp):
         integrate.update_pair_shifts(pairs.n, pairs.pi, pairs.pj, pairs.shift, wraps)
+
+
+class CorrectionWork:
+    """The work space of position_correction, regrown with the contact capacity: the pseudo-impulses and the
+    targets of the position problem, the pseudo-velocities vc (N, d), wc (N, 3) (unused: the normal-only sweep
+    moves no rotation) and the pseudo cell velocity hdotc (d, d)."""
+
+    def __init__(self, dim: int, capacity: int, n_grains: int):
+        self.P = np.zeros((capacity, dim))
+        self.target = np.zeros((capacity, dim))
+        self.vc = np.zeros((n_grains, dim))
+        self.wc = np.zeros((n_grains, 3))
+        self.hdotc = np.zeros((dim, dim))
+
+    def fits(self, capacity: int) -> bool:
+        return self.P.shape[0] >= capacity
+
+
+def position_correction(n, C: Contacts, v, hdot, dt, allowance, inv_m, inv_I, cell: CellBody, ws: CorrectionWork,
+                        mu, max_it, tol=1e-4):
+    """The split-impulse correction (cdsim/core/correction.py): ws.vc (N, d) and ws.hdotc (d, d), the
+    pseudo-velocities that bring every end-of-step gap to >= -allowance, without changing v, w or hdot. The
+    position problem is the step's frictionless problem from rest with the targets c' = -(g' + allowance)/dt,
+    solved by the normal-only sweep to a residual of tol (the cell body of the step takes part). Returns
+    (corrected contacts, sweeps, converged, smallest end gap after the correction, work of the contact impulses
+    along it); (0, 0, True, inf, 0) and zero pseudo-velocities when no end gap is deeper than the allowance."""
+    d = v.shape[1]
+    dim = contact.DIM[d]
+    ws.vc[:] = 0.0
+    ws.hdotc[:] = 0.0
+    n_corr = correction.correction_targets(dim, n, C, v, hdot, dt, allowance, ws.target)
+    if n_corr == 0:
+        return 0, 0, True, np.inf, 0.0
+    ws.P[:n] = 0.0
+    ws.wc[:] = 0.0
+    Cc = C._replace(P=ws.P, target=ws.target)
+    cellc = CellBody(ws.hdotc, np.zeros((d, d)), np.full((d, d), np.inf), cell.comps, cell.mask, cell.inv_mh)
+    it, conv, _ = sweep.solve(n, dim, None, np.zeros(0, np.int64), None, None, 1, None, Cc, ws.vc, ws.wc, inv_m,
+                              inv_I, cellc, mu, 1.0, mu != 0.0, tol, 1, max_it, sweep.RULE_RESIDUAL)
+    gap, work = correction.correction_report(dim, n, C, v, ws.vc, hdot, ws.hdotc, dt, C.P)
+    return n_corr, int(it), bool(conv), gap, work
+
+
+def add_rows(a, b, out) -> None:
+    correction.add_rows(a, b, out)
 
 
 def remap(s, Tinv, wraps, pairs: PairList, image) -> None:

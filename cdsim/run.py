@@ -64,7 +64,7 @@ def log_columns(dim: int) -> list[str]:
              "translational_energy", "cell_kinetic_energy"]
     cols += [f"h_{c}" for c in comps] + [f"strain_rate_{c}" for c in comps]
     cols += ["rate_limited", "remaps", "rebuilds", "work_stress", "work_strain", "dissipation_friction",
-             "dissipation_inelastic", "dissipation_cell", "wall_time", "event"]
+             "dissipation_inelastic", "dissipation_cell", "work_correction", "wall_time", "event"]
     return cols
 
 

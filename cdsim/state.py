@@ -90,6 +90,9 @@ class Energy:
     dissipation_friction: float = 0.0
     dissipation_inelastic: float = 0.0   # collisions / velocity jumps (normal and rolling parts)
     dissipation_cell: float = 0.0        # numerical damping of the implicit cell update: m_h |d hdot|^2 / 2
+    # work of the contact forces along the split-impulse position correction (core/correction.py): outside
+    # the mechanical balance (the correction moves positions, no velocity)
+    work_correction: float = 0.0
 
     def add(self, other: Energy) -> None:
         for k in self.__dataclass_fields__:

@@ -105,6 +105,13 @@ class Stepper:
         # the pull-back fire every step and keeps a packing at rest jittering (docs/accuracy.md)
         allowance = max(1e-4, self.tol) if sv.overlap_tolerance == "auto" else float(sv.overlap_tolerance)
         self.overlap_tol = allowance * 2.0 * rmean
+        # the overlap deeper than the allowance is removed by the contact law's velocity target (velocity) or by
+        # the split-impulse position correction after the solve (position: the law only keeps overlaps from
+        # growing, an infinite allowance for the velocity target; cdsim/core/correction.py)
+        self.position_correction = sv.overlap_correction == "position"
+        self.velocity_allowance = np.inf if self.position_correction else self.overlap_tol
+        self.corr_work = None
+        self.v_pos = np.zeros_like(state.v) if self.position_correction else None
         self.detector = Detector(self.dim, state.n, threads=self.threads)
         self.inv_mass = state.inv_mass
         self.inv_inertia = state.inv_inertia
@@ -179,7 +186,8 @@ class Stepper:
         cell = ctl.body(ctl.free_hdot(hdot0, K0, V, h, hinv, dt), ctl.bounds(h))
         # ---- narrow phase and local problems (left velocities with the start-of-step hdot)
         n_act, min_gap0, n_imp = B.narrow_phase(pairs, C, st.s, st.v, st.w, st.radius, self.inv_mass,
-                                                self.inv_inertia, h, hinv, hdot0, dt, alert, self.overlap_tol,
+                                                self.inv_inertia, h, hinv, hdot0, dt, alert,
+                                                self.velocity_allowance,
                                                 self.e_n, self.e_t, self.mu, cell)
         # ---- 2. free velocities, then the warm start applied as impulses
         B.free_velocities(st.v, L0, dt)
@@ -232,10 +240,23 @@ class Stepper:
             dissipation_inelastic=d_total - d_fric,
             dissipation_cell=ctl.dissipation(hdot, hdot0, cell.hdot_raw),
         )
-        # ---- 6. co-moving frame, then positions
+        # ---- 6. co-moving frame, then positions (with the split-impulse correction: v + v', v unchanged)
         drift = B.remove_drift(st.v, st.mass)
         h_new = h + dt * hdot
-        B.integrate_positions(st.s, st.v, inverse(h_new), dt, self.wraps, st.image, st.disp, pairs)
+        v_move = st.v
+        if self.position_correction:
+            if self.corr_work is None or not self.corr_work.fits(C.capacity):
+                self.corr_work = cpu_phases.CorrectionWork(d, C.capacity, st.n)
+            n_corr, _, _, gap_after, work_corr = B.position_correction(
+                n_act, C, st.v, hdot, dt, self.overlap_tol, self.inv_mass, self.inv_inertia, cell, self.corr_work,
+                self.mu, self.max_it)
+            if n_corr:
+                min_end_gap = gap_after
+                e.work_correction = work_corr
+                B.add_rows(st.v, self.corr_work.vc, self.v_pos)
+                v_move = self.v_pos
+                h_new = h_new + dt * self.corr_work.hdotc
+        B.integrate_positions(st.s, v_move, inverse(h_new), dt, self.wraps, st.image, st.disp, pairs)
         # ---- 7. modular remap
         remapped = False
         if self.case.cell.remap:

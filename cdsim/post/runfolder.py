@@ -47,7 +47,7 @@ class NotARunError(ValueError):
 
 #: log.csv columns with an energy (per unit thickness in 2D): J/m in 2D, J in 3D
 ENERGY_COLUMNS = ("kinetic_energy", "translational_energy", "cell_kinetic_energy", "work_stress", "work_strain",
-                  "dissipation_friction", "dissipation_inelastic", "dissipation_cell")
+                  "dissipation_friction", "dissipation_inelastic", "dissipation_cell", "work_correction")
 
 
 def column_unit(name: str, dim: int = 2) -> str:

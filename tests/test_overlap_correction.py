@@ -1,0 +1,114 @@
+"""The split-impulse position correction (solver.overlap_correction = "position", cdsim/core/correction.py):
+an overlap deeper than the allowance is removed by moving positions, and no velocity changes; against the
+velocity pull-back, which leaves the separation velocity in the grains."""
+
+import numpy as np
+import pytest
+from helpers import make_case, make_case3, stepper_for, two_disks, two_spheres
+
+DELTA = 1e-3   # overlap allowance as a fraction of the mean diameter (mean diameter 1 here: radii 0.4, 0.6)
+
+
+def pair(dim, overlap, mode, mu=0.5):
+    """Two grains of unequal size (radii 0.4 and 0.6, density 1) at rest, overlapping by `overlap`, along a
+    direction that is no coordinate axis; the cell strain-controlled at rest."""
+    sections = dict(contact={"friction": mu}, solver={"tolerance": 1e-12, "max_iterations": 1000,
+                                                      "overlap_tolerance": DELTA, "overlap_correction": mode})
+    n = np.array([3.0, 4.0, 12.0][:dim])
+    n /= np.linalg.norm(n)
+    x1 = np.full(dim, 4.0)
+    x2 = x1 + (1.0 - overlap) * n
+    if dim == 2:
+        case, st = make_case(**sections), two_disks(x1, x2, [0, 0], [0, 0], r1=0.4, r2=0.6)
+    else:
+        case, st = make_case3(**sections), two_spheres(x1, x2, [0, 0, 0], [0, 0, 0], r1=0.4, r2=0.6)
+    return case, st, n
+
+
+def centres(st):
+    return (st.h @ (st.s + st.image).T).T
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_position_correction_moves_positions_not_velocities(dim):
+    overlap = 10 * DELTA
+    case, st, n = pair(dim, overlap, "position")
+    x0 = centres(st)
+    rep = stepper_for(case, st).step(st)
+    # no velocity at all: the correction left the grains at rest (the velocity pull-back does not: below)
+    assert np.all(st.v == 0.0) and np.all(st.w == 0.0)
+    assert rep.kinetic_energy == 0.0
+    dx = centres(st) - x0
+    gap = np.linalg.norm(centres(st)[1] - centres(st)[0]) - 1.0
+    # the end gap is the allowance (first order in the correction; here to its square, 1e-5 of delta)
+    assert gap == pytest.approx(-DELTA, rel=1e-4)
+    # along the normal, split by the inverse masses: the centre of mass does not move
+    m = st.mass
+    np.testing.assert_allclose(m[0] * dx[0] + m[1] * dx[1], 0.0, atol=1e-15)
+    assert np.linalg.norm(np.cross(dx[1] - dx[0], n) if dim == 3 else
+                          (dx[1] - dx[0])[0] * n[1] - (dx[1] - dx[0])[1] * n[0]) < 1e-14
+    assert (dx[1] - dx[0]) @ n == pytest.approx(overlap - DELTA, rel=1e-4)
+    # the grains were at rest and pressed by nothing: the velocity problem's impulse is zero, so is the work
+    # of the contact forces along the correction
+    assert rep.energy.work_correction == 0.0
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_velocity_pull_back_leaves_kinetic_energy(dim):
+    # the contrast the correction exists for: the same overlap removed by the contact law's velocity target
+    overlap = 10 * DELTA
+    case, st, n = pair(dim, overlap, "velocity")
+    dt = case.simulation.dt
+    rep = stepper_for(case, st).step(st)
+    u_n = (st.v[1] - st.v[0]) @ n
+    assert u_n == pytest.approx((overlap - DELTA) / dt, rel=1e-9)
+    m1, m2 = st.mass
+    assert rep.kinetic_energy == pytest.approx(0.5 * m1 * m2 / (m1 + m2) * u_n ** 2, rel=1e-9)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_overlap_within_allowance_untouched(dim):
+    case, st, _ = pair(dim, 0.5 * DELTA, "position")
+    x0 = centres(st)
+    stepper_for(case, st).step(st)
+    np.testing.assert_array_equal(centres(st), x0)
+
+
+def test_correction_work_is_booked_under_load():
+    # two disks pressed together by an approach velocity (a perfectly inelastic impact within the step) while
+    # overlapping beyond the allowance: the impact impulse P_n > 0 acts along the correction displacement,
+    # and work_correction = P_n u'_n with u'_n = (overlap - delta) / dt
+    overlap = 10 * DELTA
+    case, st, n = pair(2, overlap, "position", mu=0.0)
+    dt = case.simulation.dt
+    m1, m2 = st.mass
+    u0 = -0.2
+    st.v[0] = -m2 * u0 / (m1 + m2) * n
+    st.v[1] = m1 * u0 / (m1 + m2) * n
+    rep = stepper_for(case, st).step(st)
+    pn = -u0 * m1 * m2 / (m1 + m2)           # the impulse that stops the approach (e_n = 0)
+    np.testing.assert_allclose(st.v, 0.0, atol=1e-14)
+    assert rep.energy.work_correction == pytest.approx(pn * (overlap - DELTA) / dt, rel=1e-6)
+
+
+def test_chain_of_overlaps_converges():
+    # a row of five disks, each pair overlapping by 20 delta, at rest: after one step every gap is at the
+    # allowance (to the correction's tolerance), the velocities are zero and the row's centre of mass is fixed
+    from cdsim.initial import state_from_arrays
+
+    r = 0.5
+    x = np.array([[2.0 + k * (2 * r - 20 * DELTA), 5.0] for k in range(5)])
+    st = state_from_arrays(x, [r] * 5, np.diag([20.0, 10.0]), 1.0)
+    case = make_case(particles={"count": 5, "density": 1.0, "radius": {"distribution": "mono", "value": r}},
+                     cell={"h": [[20.0, 0.0], [0.0, 10.0]]},
+                     solver={"tolerance": 1e-12, "max_iterations": 5000, "overlap_tolerance": DELTA,
+                             "overlap_correction": "position"})
+    c0 = centres(st).mean(0)
+    stepper_for(case, st).step(st)
+    c = centres(st)
+    gaps = np.linalg.norm(np.diff(c, axis=0), axis=1) - 2 * r
+    # Gauss-Seidel on a chain converges slowest: the correction's residual of 1e-4 leaves each gap within
+    # 1 % of the allowance of it (0.05 % of the 19 delta removed)
+    np.testing.assert_allclose(gaps, -DELTA, rtol=1e-2)
+    assert np.all(st.v == 0.0)
+    np.testing.assert_allclose(c.mean(0), c0, atol=1e-13)
