@@ -50,6 +50,8 @@ class Contacts(NamedTuple):
     pair (cap,) int64 Verlet-pair row; i, j (cap,) int32 grains; frame (cap, d, d) rows n, t1[, t2];
     ds (cap, d) reduced branch vector; branch (cap, d) l = h ds [m]; gap, ri, rj (cap,) [m];
     wn, wt (cap,) inverse local Delassus entries [kg]; target (cap, d) formal-velocity targets [m/s];
+    pull (cap,) the part of the normal target that pulls an overlap deeper than the allowance back [m/s] (0 where
+    none; the velocity pull-back's correction velocity, whose work is booked as work_correction);
     P (cap, d) impulse in the frame [N s] (per unit length in 2D); J (cap, d, d) or (1, d, d) cell Jacobian
     rows [1/m^0: reduced], allocated full size only while a component is stress-controlled.
     """
@@ -68,13 +70,14 @@ class Contacts(NamedTuple):
     target: np.ndarray
     P: np.ndarray
     J: np.ndarray
+    pull: np.ndarray
 
     @classmethod
     def allocate(cls, dim: int, cap: int, with_cell: bool) -> Contacts:
         f = lambda *shape: np.zeros((cap, *shape))  # noqa: E731
         return cls(np.zeros(cap, np.int64), np.zeros(cap, np.int32), np.zeros(cap, np.int32), f(dim, dim), f(dim),
                    f(dim), f(), f(), f(), f(), f(), f(dim), f(dim),
-                   np.zeros((cap if with_cell else 1, dim, dim)))
+                   np.zeros((cap if with_cell else 1, dim, dim)), f())
 
     @property
     def capacity(self) -> int:
@@ -90,8 +93,9 @@ class Energy:
     dissipation_friction: float = 0.0
     dissipation_inelastic: float = 0.0   # collisions / velocity jumps (normal and rolling parts)
     dissipation_cell: float = 0.0        # numerical damping of the implicit cell update: m_h |d hdot|^2 / 2
-    # work of the contact forces along the split-impulse position correction (core/correction.py): outside
-    # the mechanical balance (the correction moves positions, no velocity)
+    # work of the contact impulses along the overlap correction: the velocity pull-back's (the kinetic energy
+    # it gives the grains: an input of the balance), or the split-impulse position correction's (outside the
+    # balance: it moves positions, no velocity; core/correction.py)
     work_correction: float = 0.0
 
     def add(self, other: Energy) -> None:

@@ -219,7 +219,7 @@ class Stepper:
         rate_limited = bool(clip_cell_rate(hdot, cell.hdot_raw, cell.bound))
         # ---- report of the solved step
         Mc = np.zeros((d, d))
-        (res_sq, res_max, sum_pn, n_pos, sum_pu, d_fric, min_end_gap, n_slide) = B.contact_report(
+        (res_sq, res_max, sum_pn, n_pos, sum_pu, d_fric, min_end_gap, n_slide, pull_work) = B.contact_report(
             n_act, C, self.mu, st.v, st.w, hdot, dt, Mc)
         B.store_warm_start(n_act, C, pairs)
         mean_pn = sum_pn / n_pos if n_pos else 0.0
@@ -231,7 +231,9 @@ class Stepper:
             residual_max = residual
         # ---- energy terms of this step (README, "Energy bookkeeping"; cdsim/control.py)
         jump = B.velocity_jump(st.v, st.w, self.v_free, self.w_free, st.mass, st.inertia)
-        d_total = -sum_pu + jump
+        # the velocity pull-back's work (pull_work = sum P_n c_pull >= 0) is energy the correction gives the
+        # grains, booked as work_correction and not as negative dissipation (-sum P.u holds -P_n c_pull)
+        d_total = -sum_pu + jump + pull_work
         M_int = Mc / dt + K0
         e = Energy(
             work_stress=ctl.stress_work(hdot, V, hinv, dt),
@@ -239,6 +241,7 @@ class Stepper:
             dissipation_friction=d_fric,
             dissipation_inelastic=d_total - d_fric,
             dissipation_cell=ctl.dissipation(hdot, hdot0, cell.hdot_raw),
+            work_correction=pull_work,
         )
         # ---- 6. co-moving frame, then positions (with the split-impulse correction: v + v', v unchanged)
         drift = B.remove_drift(st.v, st.mass)

@@ -105,7 +105,8 @@ class Probe:
             st.step, st.stage, rep.max_overlap, rep.kinetic_energy, rep.cell_kinetic_energy, rep.iterations,
             rep.converged, rep.n_active, rep.n_contacts, rep.n_impacting, rep.n_sliding,
             stress_invariants(rep.sigma)[0], float(np.abs(st.v).max()), stepper.packing_fraction(st),
-            st.ke_stage0, e.work_stress + e.work_strain,
+            # the velocity pull-back's work is an input of the balance (run-folder.md, work_correction)
+            st.ke_stage0, e.work_stress + e.work_strain + (0.0 if stepper.position_correction else e.work_correction),
             e.dissipation_friction + e.dissipation_inelastic + e.dissipation_cell, rep.residual, rep.rate_limited,
             len(st.s), float(st.s.min()), float(st.s.max()), float(perpendicular_widths(st.h).min())))
 

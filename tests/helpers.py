@@ -145,6 +145,10 @@ def assert_energy_closes(log, case, s0, rel=2e-3):
     for stage, g in log.groupby("stage_index"):
         end = g.iloc[-1]
         work = end["work_stress"] + end["work_strain"]
+        if case.solver.overlap_correction == "velocity":
+            # the pull-back's work is energy given to the grains (its correction is a velocity); the
+            # position correction's work_correction is outside the balance (it moves no velocity)
+            work += end["work_correction"]
         diss = end["dissipation_friction"] + end["dissipation_inelastic"] + end["dissipation_cell"]
         stress_comps = [c for c, v in case.stages[stage].control.items() if hasattr(v, "stress")]
         # kinetic energies at the stage start: grains (translation + rotation) and the cell's

@@ -112,3 +112,37 @@ def test_chain_of_overlaps_converges():
     np.testing.assert_allclose(gaps, -DELTA, rtol=1e-2)
     assert np.all(st.v == 0.0)
     np.testing.assert_allclose(c.mean(0), c0, atol=1e-13)
+
+
+def test_pull_back_energy_is_booked_not_negative_dissipation(packed_state, tmp_path):
+    # a jammed packing held at its pressure with the old default (change rule at 1e-3, allowance 1e-3 <d>):
+    # the pull-back fires at many steps (docs/solver.md, "At rest"). Its work is booked as work_correction,
+    # so the inelastic dissipation never decreases (it did before: the pull-back's energy appeared as
+    # negative increments) and the energy balance closes with the correction's work on the input side.
+    import pandas as pd
+    from helpers import assert_energy_closes, case_dict
+
+    from cdsim.config import case_from_dict
+    from cdsim.run import run_case
+
+    p0 = 1.0e4
+    d = case_dict(simulation={"dimension": 2, "dt": 2e-4, "seed": 7}, contact={"friction": 0.3},
+                  solver={"tolerance": 1e-3, "criterion": "quad", "max_iterations": 1000},
+                  output={"log_every": 1})
+    d["particles"] = {"from": str(packed_state[2] / "checkpoint.h5")}
+    d["cell"] = {}
+    d["stages"] = [{"name": "hold", "until": {"steps": 400},
+                    "control": {"xx": {"stress": p0}, "yy": {"stress": p0}, "xy": {"stress": 0.0}}}]
+    case = case_from_dict(d)
+    res = run_case(case, tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    log = pd.read_csv(tmp_path / "run" / "log.csv")
+    assert log["work_correction"].iloc[-1] > 0.0           # the pull-back did fire
+    inc = np.diff(np.r_[0.0, log["dissipation_inelastic"].to_numpy()])
+    turnover = abs(log["work_stress"].iloc[-1]) + log["dissipation_inelastic"].iloc[-1]
+    # what is left is the solver's tolerance (P_n u_n = P_n c_n only to it): the negative increments sum to
+    # 1.1e-3 of the turnover here (3.5 % of the steps); booked as before, as dissipation, the pull-back's
+    # work made them 5.2e-2 (47 % of the steps), and work_correction is 45 % of the turnover
+    assert inc[inc < 0].sum() >= -5e-3 * turnover, (inc[inc < 0].sum(), turnover)
+    assert np.all(np.diff(log["work_correction"].to_numpy()) >= 0.0)
+    assert_energy_closes(log, case, packed_state[1])

@@ -281,13 +281,18 @@ def narrow_phase(dim, npairs, pi, pj, pshift, pairP, pairT, s, v, w, radius, inv
         # end-of-step gap >= -overlap_tol: gaps may close, overlaps within the allowance stay as they
         # are, deeper ones are pushed back to the allowance within the step
         ge = g + overlap_tol if g < -overlap_tol else (0.0 if g < 0.0 else g)
+        # the same target without the pull-back (an overlap may not grow, nothing more): the difference is
+        # the pull-back's correction velocity, kept for the energy books (contact_report)
+        ge0 = 0.0 if g < 0.0 else g
         if g + dt * u[0] < 0.0:
             C.target[k, 0] = max(-e_n * u[0], -ge / dt)
+            C.pull[k] = C.target[k, 0] - max(-e_n * u[0], -ge0 / dt)
             for r in range(1, d):
                 C.target[k, r] = e_t * u[r]
             n_imp += 1
         else:
             C.target[k, 0] = -ge / dt
+            C.pull[k] = C.target[k, 0] + ge0 / dt
             for r in range(1, d):
                 C.target[k, r] = 0.0
         wnn = inv_m[i] + inv_m[j]
@@ -394,11 +399,12 @@ def scaled_residual(dim, n, C, mu, v, w, hdot):
 def contact_report(dim, n, C, mu, v, w, hdot, dt, M):
     """Diagnostics of the solved step; adds sum P (x) l (the impulse moment) to M (d, d).
 
-    Returns (res_sq, res_max, sum_pn, n_pos, sum_Pu, dissip_friction, min_end_gap, n_sliding):
+    Returns (res_sq, res_max, sum_pn, n_pos, sum_Pu, dissip_friction, min_end_gap, n_sliding, pull_work):
     res_*: natural-map residual of the contact laws at the final velocities (impulse units), i.e. the
     change a Jacobi sweep would still make; sum_Pu = sum_c P . u_c (for the energy balance);
     dissip_friction = -sum P_t . u_t; min_end_gap: smallest end-of-step gap |l + dt U| - r_i - r_j exactly
-    (positions advance as l' = l + dt U with U the centre relative velocity).
+    (positions advance as l' = l + dt U with U the centre relative velocity); pull_work = sum P_n C.pull, the
+    work of the contact impulses along the velocity pull-back (the kinetic energy it gives the grains).
     """
     d = len(dim)
     res_sq = 0.0
@@ -409,12 +415,14 @@ def contact_report(dim, n, C, mu, v, w, hdot, dt, M):
     dfric = 0.0
     min_end_gap = np.inf
     n_slide = 0
+    pull_work = 0.0
     u = np.empty(d)
     U = np.empty(d)
     pw = np.empty(d)
     for k in range(n):
         relative_velocity(dim, C, k, v, w, hdot, u, U)
         pn = C.P[k, 0]
+        pull_work += pn * C.pull[k]
         r2 = law_residual_sq(pn, C.P[k, 1], C.P[k, 2] if d == 3 else 0.0, u[0] - C.target[k, 0],
                              u[1] + C.target[k, 1], (u[2] + C.target[k, 2]) if d == 3 else 0.0, C.wn[k], C.wt[k],
                              mu, d)
@@ -453,7 +461,7 @@ def contact_report(dim, n, C, mu, v, w, hdot, dt, M):
         ge = math.sqrt(sq) - C.ri[k] - C.rj[k]
         if ge < min_end_gap:
             min_end_gap = ge
-    return res_sq, math.sqrt(res_max), sum_pn, n_pos, sum_pu, dfric, min_end_gap, n_slide
+    return res_sq, math.sqrt(res_max), sum_pn, n_pos, sum_pu, dfric, min_end_gap, n_slide, pull_work
 
 
 @jit
