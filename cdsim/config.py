@@ -233,13 +233,15 @@ class Solver(_Model):
                             "restart; newton: semismooth Newton, sparse direct solves, frictionless scenes only "
                             "(docs/solver.md: both faster than nlgs on frictionless scenes only; serial)"
     )
-    criterion: Literal["quad", "max", "error", "residual"] | None = Field(
+    criterion: Literal["quad", "max", "error", "residual", "flow"] | None = Field(
         None,
         description="stopping rule (docs/solver.md); default quad for nlgs, residual for apgd and newton. quad: "
                     "rms impulse change of a sweep / mean normal impulse; max: largest change / mean normal impulse; "
                     "error: "
                     "estimated relative impulse error ||P - P*|| / ||P||; residual: rms scaled natural-map "
-                    "residual / mean normal impulse (the log's residual column)",
+                    "residual / mean normal impulse (the log's residual column); flow: the residual velocity "
+                    "it leaves / the flow's speed (fluctuations, deformation, or at rest the equilibrium "
+                    "threshold's speed)",
     )
     relaxation: Annotated[float, Field(gt=0, lt=2)] = Field(1.0, description="over-relaxation factor")
     threads: Annotated[int, Field(ge=1)] = Field(
@@ -249,7 +251,7 @@ class Solver(_Model):
     )
     overlap_tolerance: Literal["auto"] | NonNegFloat = Field(
         "auto", description="overlap allowance, fraction of the mean diameter: deeper overlaps are pulled back; "
-                            "auto = max(1e-4, tolerance)"
+                            "auto = max(1e-4, tolerance) (1e-4 with criterion flow)"
     )
     overlap_correction: Literal["velocity", "position"] = Field(
         "velocity", description="how an overlap deeper than the allowance is removed: velocity = a separation "
@@ -264,7 +266,8 @@ class Solver(_Model):
             raise ValueError("min_iterations must be <= max_iterations")
         if self.method != "nlgs" and self.criterion not in (None, "residual"):
             raise ValueError(f"criterion {self.criterion!r}: method {self.method!r} stops on 'residual' only (its "
-                             "iterates are not Gauss-Seidel sweeps: their change is no measure of convergence)")
+                             "iterates are not Gauss-Seidel sweeps: their change is no measure of convergence; the "
+                             "flow rule's per-step bound is computed for the Gauss-Seidel solve only)")
         if self.method != "nlgs" and self.threads > 1:
             raise ValueError(f"threads > 1: method {self.method!r} is serial (use threads = 1, or method 'nlgs')")
         return self

@@ -37,6 +37,32 @@ ALERT_FLOOR = 0.1
 ALERT_SPEED_FACTOR = 3.0
 #: automatic Verlet skin as a fraction of the mean radius
 AUTO_MARGIN = 0.5
+#: the flow rule's speed scale at rest: the speed of a mean grain whose translational kinetic energy is the
+#: equilibrium threshold of until.equilibrium (its default kinetic_tolerance, 1e-6 p <d>^d)
+FLOW_REST_KINETIC = 1.0e-6
+
+
+def flow_bound(tau: float, n: int, C: Contacts, ke_t: float, mass: np.ndarray, L: np.ndarray, d_mean: float,
+               V: float, dt: float) -> float:
+    """The flow rule's bound on the rms natural-map residual of the step (impulse units; solver.criterion =
+    "flow", docs/solver.md): tau * v_ref * <m_eff>, the impulse that changes a contact's relative velocity by
+    tau v_ref, with <m_eff> the mean effective normal mass 1/W_nn of the n active contacts and v_ref the
+    fastest of the flow's speeds at the start of the step:
+      the grains' rms fluctuating speed sqrt(2 KE_t / M),
+      the cell's deformation over one mean diameter |L| <d> (L = hdot h^-1, Frobenius norm),
+      the speed at rest: sqrt(2 FLOW_REST_KINETIC p <d>^d / <m>), p the pressure of the warm-start impulses
+      (their normal virial sum P_n |l| / (d V dt): from the state alone, so that a resumed run stays bitwise).
+    A grain's velocity error is then a fraction tau of how fast things move, and at rest a fraction tau of
+    the equilibrium threshold's speed: a packing at rest does not creep (docs/solver.md, "At rest")."""
+    if n == 0:
+        return 0.0
+    d = L.shape[0]
+    v_fluct = float(np.sqrt(2.0 * ke_t / mass.sum()))
+    v_strain = float(np.linalg.norm(L)) * d_mean
+    pn = C.P[:n, 0]
+    p_warm = float(np.dot(pn, C.gap[:n] + C.ri[:n] + C.rj[:n])) / (d * V * dt)
+    v_rest = float(np.sqrt(2.0 * FLOW_REST_KINETIC * max(p_warm, 0.0) * d_mean ** d / mass.mean()))
+    return tau * max(v_fluct, v_strain, v_rest) * float(C.wn[:n].mean())
 
 
 @dataclass
@@ -85,6 +111,9 @@ class Stepper:
         self.min_it = int(sv.min_iterations)
         self.max_it = int(sv.max_iterations)
         self.rule = RULES[sv.stopping_rule]
+        self.flow_rule = sv.stopping_rule == "flow"
+        self.step_tolerance = self.tol   # the bound the last solve stopped on (flow: flow_bound's, an impulse)
+        self.d_mean = 2.0 * float(state.radius.mean())
         self.method = sv.method
         self.relax = float(sv.relaxation)
         # threads (solver.threads, docs/performance.md): > 1 selects the block-parallel sweep and detection;
@@ -103,7 +132,9 @@ class Stepper:
         self.alert_floor = ALERT_FLOOR * rmean
         # the tolerance-induced overlap error per step grows with the tolerance: an allowance below it makes
         # the pull-back fire every step and keeps a packing at rest jittering (docs/accuracy.md)
-        allowance = max(1e-4, self.tol) if sv.overlap_tolerance == "auto" else float(sv.overlap_tolerance)
+        # (the flow rule's tolerance is a ratio of speeds, no impulse ratio: its auto allowance is the floor)
+        auto = 1e-4 if self.flow_rule else max(1e-4, self.tol)
+        allowance = auto if sv.overlap_tolerance == "auto" else float(sv.overlap_tolerance)
         self.overlap_tol = allowance * 2.0 * rmean
         # the overlap deeper than the allowance is removed by the contact law's velocity target (velocity) or by
         # the split-impulse position correction after the solve (position: the law only keeps overlaps from
@@ -193,6 +224,11 @@ class Stepper:
         B.free_velocities(st.v, L0, dt)
         self.v_free[:] = st.v
         self.w_free[:] = st.w
+        # the flow rule's bound for this step, from the warm start (before it is applied: the same numbers
+        # after a resume)
+        tol = (flow_bound(self.tol, n_act, C, ke_t0, st.mass, L0, self.d_mean, V, dt) if self.flow_rule
+               else self.tol)
+        self.step_tolerance = tol
         B.warm_start(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell)
         # ---- 5. nonlinear Gauss-Seidel, the cell one more body of the sweep
         if self.threads > 1:
@@ -200,20 +236,20 @@ class Stepper:
             # each strip sweeps with its own copy of the cell, summed after the strips (sweep.sweep_blocks)
             strip_blocks(n_act, C.i, C.j, st.s, self.threads, self.perm, self.bstart)
             iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
-                                        self.tol, self.min_it, self.max_it, self.rule, self.relax,
+                                        tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential, order=self.perm[:n_act],
                                         blocks=(self.bstart, self.threads, self.part))
         elif self.method == "newton":
             iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
-                                        self.tol, self.min_it, self.max_it, self.rule, newton=True)
+                                        tol, self.min_it, self.max_it, self.rule, newton=True)
         elif self.method == "apgd":
             if self.apgd_work is None or not self.apgd_work.fits(C.capacity, st.n):
                 self.apgd_work = cpu_phases.APGDWork(d, C.capacity, st.n)
             iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
-                                        self.tol, self.min_it, self.max_it, self.rule, apgd_work=self.apgd_work)
+                                        tol, self.min_it, self.max_it, self.rule, apgd_work=self.apgd_work)
         else:
             iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
-                                        self.tol, self.min_it, self.max_it, self.rule, self.relax,
+                                        tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential)
         hdot = cell.hdot
         rate_limited = bool(clip_cell_rate(hdot, cell.hdot_raw, cell.bound))

@@ -42,6 +42,8 @@ SETTINGS = {
     "residual1e-4-velocity": {"criterion": "residual", "tolerance": 1e-4, "overlap_correction": "velocity"},
     "residual1e-5-position": {"criterion": "residual", "tolerance": 1e-5, "overlap_correction": "position"},
     "residual1e-5-velocity": {"criterion": "residual", "tolerance": 1e-5, "overlap_correction": "velocity"},
+    "flow1e-2-velocity": {"criterion": "flow", "tolerance": 1e-2, "overlap_correction": "velocity"},
+    "flow1e-1-velocity": {"criterion": "flow", "tolerance": 1e-1, "overlap_correction": "velocity"},
 }
 
 

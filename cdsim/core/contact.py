@@ -375,6 +375,16 @@ def law_residual_sq(pn, p1, p2, un, u1, u2, wn, wt, mu, d):
 def scaled_residual(dim, n, C, mu, v, w, hdot):
     """The log's residual: rms over the contacts of the scaled natural-map residual (law_residual_sq) over the
     mean normal impulse of the contacts that carry one (contact_report, step.py). Mutates nothing."""
+    rms, mean_pn = residual_rms(dim, n, C, mu, v, w, hdot)
+    if mean_pn > 0.0:
+        return rms / mean_pn
+    return 0.0 if rms == 0.0 else np.inf
+
+
+@jit
+def residual_rms(dim, n, C, mu, v, w, hdot):
+    """(rms over the n contacts of the scaled natural-map residual in impulse units, mean normal impulse of the
+    contacts that carry one). Mutates nothing."""
     d = len(dim)
     u = np.empty(d)
     U = np.empty(d)
@@ -391,8 +401,8 @@ def scaled_residual(dim, n, C, mu, v, w, hdot):
             sum_pn += pn
             n_pos += 1
     if n_pos == 0:
-        return 0.0 if res_sq == 0.0 else np.inf
-    return math.sqrt(res_sq / n_pos) / (sum_pn / n_pos)
+        return (math.sqrt(res_sq / n) if n > 0 else 0.0), 0.0
+    return math.sqrt(res_sq / n_pos), sum_pn / n_pos
 
 
 @jit
