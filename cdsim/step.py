@@ -44,16 +44,18 @@ FLOW_REST_KINETIC = 1.0e-6
 
 def flow_bound(tau: float, n: int, C: Contacts, ke_t: float, mass: np.ndarray, L: np.ndarray, d_mean: float,
                V: float, dt: float) -> float:
-    """The flow rule's bound on the rms natural-map residual of the step (impulse units; solver.criterion =
-    "flow", docs/solver.md): tau * v_ref * <m_eff>, the impulse that changes a contact's relative velocity by
-    tau v_ref, with <m_eff> the mean effective normal mass 1/W_nn of the n active contacts and v_ref the
-    fastest of the flow's speeds at the start of the step:
+    """The flow rule's bound on the step's residual velocity (solver.criterion = "flow", docs/solver.md): the
+    rms over the contacts of the natural-map residual in velocity units (contact.velocity_residual_rms: each
+    contact's residual impulse times its W, the relative-velocity error it leaves) must be <= tau * v_ref,
+    v_ref the fastest of the flow's speeds at the start of the step:
       the grains' rms fluctuating speed sqrt(2 KE_t / M),
       the cell's deformation over one mean diameter |L| <d> (L = hdot h^-1, Frobenius norm),
       the speed at rest: sqrt(2 FLOW_REST_KINETIC p <d>^d / <m>), p the pressure of the warm-start impulses
-      (their normal virial sum P_n |l| / (d V dt): from the state alone, so that a resumed run stays bitwise).
-    A grain's velocity error is then a fraction tau of how fast things move, and at rest a fraction tau of
-    the equilibrium threshold's speed: a packing at rest does not creep (docs/solver.md, "At rest")."""
+      of the n active contacts (their normal virial sum P_n |l| / (d V dt): from the state alone, so that a
+      resumed run stays bitwise).
+    A contact's velocity error is then a fraction tau of how fast things move, and at rest a fraction tau of
+    the equilibrium threshold's speed: a packing at rest does not creep (docs/solver.md, "At rest"); per
+    contact, so that light grains (small effective masses) are held to the same speed as heavy ones."""
     if n == 0:
         return 0.0
     d = L.shape[0]
@@ -62,7 +64,7 @@ def flow_bound(tau: float, n: int, C: Contacts, ke_t: float, mass: np.ndarray, L
     pn = C.P[:n, 0]
     p_warm = float(np.dot(pn, C.gap[:n] + C.ri[:n] + C.rj[:n])) / (d * V * dt)
     v_rest = float(np.sqrt(2.0 * FLOW_REST_KINETIC * max(p_warm, 0.0) * d_mean ** d / mass.mean()))
-    return tau * max(v_fluct, v_strain, v_rest) * float(C.wn[:n].mean())
+    return tau * max(v_fluct, v_strain, v_rest)
 
 
 @dataclass
@@ -112,7 +114,7 @@ class Stepper:
         self.max_it = int(sv.max_iterations)
         self.rule = RULES[sv.stopping_rule]
         self.flow_rule = sv.stopping_rule == "flow"
-        self.step_tolerance = self.tol   # the bound the last solve stopped on (flow: flow_bound's, an impulse)
+        self.step_tolerance = self.tol   # the bound the last solve stopped on (flow: flow_bound's, a speed)
         self.d_mean = 2.0 * float(state.radius.mean())
         self.method = sv.method
         self.relax = float(sv.relaxation)

@@ -44,6 +44,7 @@ SETTINGS = {
     "residual1e-5-velocity": {"criterion": "residual", "tolerance": 1e-5, "overlap_correction": "velocity"},
     "flow1e-2-velocity": {"criterion": "flow", "tolerance": 1e-2, "overlap_correction": "velocity"},
     "flow1e-1-velocity": {"criterion": "flow", "tolerance": 1e-1, "overlap_correction": "velocity"},
+    "flow1e-3-velocity": {"criterion": "flow", "tolerance": 1e-3, "overlap_correction": "velocity"},
 }
 
 

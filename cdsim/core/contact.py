@@ -354,20 +354,27 @@ def store_warm_start(dim, n, C, pairP, pairT):
 
 
 @jit
-def law_residual_sq(pn, p1, p2, un, u1, u2, wn, wt, mu, d):
-    """Squared scaled natural-map residual of one contact (impulse units): |r - local(r, u)|^2, the change the
-    exact local solution (a Jacobi step) would make to r = (pn, p1[, p2]) at the law velocity
-    (un, u1[, u2]) = (u_n - c_n, u_t + c_t), with the contact's effective masses wn, wt. Zero iff the contact
-    satisfies Signorini-Coulomb. d: 2 or 3 (p2, u2 unused in 2D)."""
+def law_change(pn, p1, p2, un, u1, u2, wn, wt, mu, d):
+    """The change (dn, d1, d2) that the exact local solution (a Jacobi step) would make to r = (pn, p1[, p2]) at
+    the law velocity (un, u1[, u2]) = (u_n - c_n, u_t + c_t), with the contact's effective masses wn, wt: the
+    scaled natural-map residual of one contact (impulse units), zero iff the contact satisfies
+    Signorini-Coulomb. d: 2 or 3 (p2, u2 unused in 2D; d2 = 0)."""
     qn = pn - un * wn
     if qn < 0.0:
         qn = 0.0
     y1 = p1 - u1 * wt
     y2 = (p2 - u2 * wt) if d == 3 else 0.0
     q1, q2 = coulomb_disk(y1, y2, mu * qn)
-    r2 = (qn - pn) ** 2 + (q1 - p1) ** 2
+    return qn - pn, q1 - p1, (q2 - p2) if d == 3 else 0.0
+
+
+@jit
+def law_residual_sq(pn, p1, p2, un, u1, u2, wn, wt, mu, d):
+    """Squared scaled natural-map residual of one contact (impulse units): |law_change|^2."""
+    dn, d1, d2 = law_change(pn, p1, p2, un, u1, u2, wn, wt, mu, d)
+    r2 = dn ** 2 + d1 ** 2
     if d == 3:
-        r2 += (q2 - p2) ** 2
+        r2 += d2 ** 2
     return r2
 
 
@@ -379,6 +386,32 @@ def scaled_residual(dim, n, C, mu, v, w, hdot):
     if mean_pn > 0.0:
         return rms / mean_pn
     return 0.0 if rms == 0.0 else np.inf
+
+
+@jit
+def velocity_residual_rms(dim, n, C, mu, v, w, hdot):
+    """The flow rule's measure: rms over the contacts of the natural-map residual in velocity units, each
+    component of law_change divided by its effective mass (dn / wn, dt / wt: the relative-velocity change the
+    contact's residual impulse would make), summed over the n contacts and divided by the number that carry
+    a normal impulse (by n when none does), as the log's residual. Mutates nothing."""
+    d = len(dim)
+    u = np.empty(d)
+    U = np.empty(d)
+    res_sq = 0.0
+    n_pos = 0
+    for k in range(n):
+        relative_velocity(dim, C, k, v, w, hdot, u, U)
+        dn, d1, d2 = law_change(C.P[k, 0], C.P[k, 1], C.P[k, 2] if d == 3 else 0.0, u[0] - C.target[k, 0],
+                                u[1] + C.target[k, 1], (u[2] + C.target[k, 2]) if d == 3 else 0.0, C.wn[k],
+                                C.wt[k], mu, d)
+        x = dn / C.wn[k]
+        y = (d1 * d1 + d2 * d2) / (C.wt[k] * C.wt[k])
+        res_sq += x * x + y
+        if C.P[k, 0] > 0.0:
+            n_pos += 1
+    if n_pos == 0:
+        return math.sqrt(res_sq / n) if n > 0 else 0.0
+    return math.sqrt(res_sq / n_pos)
 
 
 @jit

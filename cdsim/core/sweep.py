@@ -37,7 +37,7 @@ from numba.extending import overload
 
 from cdsim.core import cellbody, jit, pjit
 from cdsim.core.cellbody import CellBody
-from cdsim.core.contact import local_solve, normal_update, residual_rms, scaled_residual, sweep_reference
+from cdsim.core.contact import local_solve, normal_update, scaled_residual, sweep_reference, velocity_residual_rms
 
 
 @jit
@@ -248,8 +248,8 @@ def sweep(kernel, dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax,
 
 #: stopping rules of solve (solver.criterion): the impulse change of the last sweep (quad: rms, max: largest)
 #: over the mean normal impulse, or the a-posteriori estimate of the relative impulse error (error_estimate)
-#: (residual: the log's residual), or that residual in impulse units against an absolute bound (flow: the
-#: Stepper turns solver.tolerance into that bound each step, flow_bound in cdsim/step.py)
+#: (residual: the log's residual), or that residual in velocity units against a speed (flow: the Stepper
+#: turns solver.tolerance into that speed each step, flow_bound in cdsim/step.py)
 RULE_QUAD, RULE_MAX, RULE_ERROR, RULE_RESIDUAL, RULE_FLOW = 0, 1, 2, 3, 4
 RULES = {"quad": RULE_QUAD, "max": RULE_MAX, "error": RULE_ERROR, "residual": RULE_RESIDUAL, "flow": RULE_FLOW}
 #: the residual rule checks after k sweeps every max(RESIDUAL_CHECK_MIN, k // RESIDUAL_CHECK_DIV) sweeps: a check
@@ -394,7 +394,7 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     rule: RULE_QUAD / RULE_MAX (criterion, every sweep), RULE_ERROR (error_estimate, every
     max(1, it // ERROR_CHECK_DIV) sweeps), RULE_RESIDUAL (contact.scaled_residual: the log's residual, after
     the first sweep and then every max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV) sweeps) or RULE_FLOW (the
-    same residual in impulse units, contact.residual_rms, on the same schedule; tol is then an impulse). Stops
+    residual in velocity units, contact.velocity_residual_rms, on the same schedule; tol is then a speed). Stops
     after at least min_it sweeps when the rule's value < tol (flow: <= tol, so that a zero bound is met by a
     problem that is solved exactly).
     Returns (iterations, converged, the rule's last value).
@@ -437,7 +437,7 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
             if it < next_check:
                 continue
             next_check = it + max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV)
-            crit = residual_rms(dim, n, C, mu, v, w, cell.hdot)[0]
+            crit = velocity_residual_rms(dim, n, C, mu, v, w, cell.hdot)
         else:
             crit = criterion(dsq, dmax, sum_pn, n_pos, rule == RULE_MAX)
         if it >= min_it and (crit < tol or rule == RULE_FLOW and crit <= tol):
