@@ -31,7 +31,8 @@ The pseudo-rotations it computes move nothing (a disk's or a sphere's orientatio
 What it does not do (measured, docs/solver.md "At rest"): it is no cure for a loose solve. An overlap
 that the tolerance creates is removed at the position level, but the velocity error that created it is not
 fed back into the stress: under stress control the cell keeps contracting at the rate of the solver's error
-and the correction pushes the grains into the voids, so phi creeps at least as fast as with the pull-back.
+and the correction pushes the grains into the voids, so phi creeps (2-20x more than with the pull-back at
+the residual rule's 1e-4 and 1e-5, as much at the default).
 
 Energy. The correction changes no velocity, so it adds no kinetic energy and does no work on the cell. What is
 booked (``work_correction``) is the work the solved contact forces do along the correction displacements,
