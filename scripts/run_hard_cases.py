@@ -87,7 +87,7 @@ _PROBE_FIELDS = ("step", "stage", "max_overlap", "kinetic_energy", "cell_kinetic
                  "ke_stage0", "work", "dissipation", "residual", "rate_limited",
                  # every grain still there with its reduced coordinates in [0, 1), and the cell's narrowest
                  # perpendicular width (the 3D cases check these; NaN when rechecking an older probe.npz)
-                 "n_grains", "s_min", "s_max", "width")
+                 "n_grains", "s_min", "s_max", "width", "translational_energy")
 
 
 class Probe:
@@ -108,7 +108,8 @@ class Probe:
             # the velocity pull-back's work is an input of the balance (run-folder.md, work_correction)
             st.ke_stage0, e.work_stress + e.work_strain + (0.0 if stepper.position_correction else e.work_correction),
             e.dissipation_friction + e.dissipation_inelastic + e.dissipation_cell, rep.residual, rep.rate_limited,
-            len(st.s), float(st.s.min()), float(st.s.max()), float(perpendicular_widths(st.h).min())))
+            len(st.s), float(st.s.min()), float(st.s.max()), float(perpendicular_widths(st.h).min()),
+            rep.translational_energy))
 
     def finish(self) -> Probe:
         arr = np.array(self.rows, dtype=float).reshape(-1, len(_PROBE_FIELDS))
@@ -577,6 +578,33 @@ def case_dense(size: str, root: Path) -> list[Check]:
         figure(o.name, "steps at max_iterations = 2000", unconv),
         figure(o.name, "mean iterations (shear)", float(sh["iterations"].mean())),
         *energy_checks(o, 1, "shear"),
+        wall(o),
+    ]
+
+
+@hard_case("at_rest", "compressed at 0.2 t_i to equilibrium, held 10^4 steps at 0.5 t_i: KE below the threshold, "
+                      "phi within 1e-4 (flow rule)")
+def case_at_rest(size: str, root: Path) -> list[Check]:
+    o = run_hard("at_rest", _size(size, ["stages.1.until.steps=2000"], []), root / "at_rest")
+    hold = o.probe.stage(1)
+    p = o.case.stages[0].control["xx"].stress
+    threshold = o.case.stages[0].until.kinetic_tolerance * p * o.mean_diameter ** 2
+    n = len(o.radius)
+    ke = hold["translational_energy"] / n
+    drift = float(np.max(np.abs(hold["phi"] - hold["phi"][0])))
+    t_i = o.mean_diameter * math.sqrt(o.case.particles.density / p)
+    return [
+        exit_check(o),
+        figure(o.name, "hold dt / t_i (t_i = <d> sqrt(rho / p))", (o.case.stages[1].dt or 0.0) / t_i),
+        end_check(o, 0, "equilibrium"),
+        figure(o.name, "compression steps", int(len(o.probe.stage(0)["step"]))),
+        check(o.name, "hold: max translational KE per grain / equilibrium threshold, every step",
+              float(ke.max() / threshold), "< 1", ke.max() < threshold),
+        figure(o.name, "hold: max KE with rotations per grain / threshold",
+               float(hold["kinetic_energy"].max() / n / threshold)),
+        check(o.name, "hold: max |phi - phi(start)|", drift, "< 1e-4", drift < 1e-4),
+        figure(o.name, "hold: mean iterations", float(hold["iterations"].mean())),
+        *energy_checks(o, 1, "hold"),
         wall(o),
     ]
 

@@ -179,7 +179,7 @@ def test_bad_input_unknown_key(demo, override, key):
     ("output=3", "output", "must be a table"),
     ("stages={a=1}", "stages", "must be a list"),
     ("stages.0.control.xx=3", "stages.0.control.xx", "must be a table"),
-    ("solver.criterion=\"mean\"", "solver.criterion", "must be 'quad', 'max', 'error' or 'residual'"),
+    ("solver.criterion=\"mean\"", "solver.criterion", "must be 'quad', 'max', 'error', 'residual' or 'flow'"),
     ('particles.radius={distribution="gauss", value=1.0}', "particles.radius", "distribution must be one of"),
 ])
 def test_bad_input_wrong_type(demo, override, key, rule):
