@@ -391,7 +391,7 @@ def scaled_residual(dim, n, C, mu, v, w, hdot):
 @jit
 def velocity_residual_rms(dim, n, C, mu, v, w, hdot):
     """The flow rule's measure: rms over the contacts of the natural-map residual in velocity units, each
-    component of law_change divided by its effective mass (dn / wn, dt / wt: the relative-velocity change the
+    component of law_change divided by its effective mass (normal / wn, tangential / wt: the velocity change the
     contact's residual impulse would make), summed over the n contacts and divided by the number that carry
     a normal impulse (by n when none does), as the log's residual. Mutates nothing."""
     d = len(dim)
