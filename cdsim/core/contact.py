@@ -390,34 +390,17 @@ def scaled_residual(dim, n, C, mu, v, w, hdot):
 
 @jit
 def velocity_residual_rms(dim, n, C, mu, v, w, hdot):
-    """The flow rule's measure: rms over the contacts of the natural-map residual in velocity units, each
-    component of law_change divided by its effective mass (normal / wn, tangential / wt: the velocity change the
-    contact's residual impulse would make), summed over the n contacts and divided by the number that carry
-    a normal impulse (by n when none does), as the log's residual. Mutates nothing."""
-    d = len(dim)
-    u = np.empty(d)
-    U = np.empty(d)
-    res_sq = 0.0
-    n_pos = 0
-    for k in range(n):
-        relative_velocity(dim, C, k, v, w, hdot, u, U)
-        dn, d1, d2 = law_change(C.P[k, 0], C.P[k, 1], C.P[k, 2] if d == 3 else 0.0, u[0] - C.target[k, 0],
-                                u[1] + C.target[k, 1], (u[2] + C.target[k, 2]) if d == 3 else 0.0, C.wn[k],
-                                C.wt[k], mu, d)
-        x = dn / C.wn[k]
-        y = (d1 * d1 + d2 * d2) / (C.wt[k] * C.wt[k])
-        res_sq += x * x + y
-        if C.P[k, 0] > 0.0:
-            n_pos += 1
-    if n_pos == 0:
-        return math.sqrt(res_sq / n) if n > 0 else 0.0
-    return math.sqrt(res_sq / n_pos)
+    """The flow rule's measure: rms over the contacts of the natural-map residual in velocity units (each
+    component of law_change divided by its effective mass, normal / wn, tangential / wt: the velocity change
+    the contact's residual impulse would make), normalised as the log's residual. Mutates nothing."""
+    return residual_rms(dim, n, C, mu, v, w, hdot, True)[0]
 
 
 @jit
-def residual_rms(dim, n, C, mu, v, w, hdot):
-    """(rms over the n contacts of the scaled natural-map residual in impulse units, mean normal impulse of the
-    contacts that carry one). Mutates nothing."""
+def residual_rms(dim, n, C, mu, v, w, hdot, velocity=False):
+    """(rms of the scaled natural-map residual, mean normal impulse of the contacts that carry one): summed over
+    the n contacts, divided by the number that carry a normal impulse (by n when none does). In impulse units
+    (law_residual_sq), or with velocity in velocity units (velocity_residual_rms). Mutates nothing."""
     d = len(dim)
     u = np.empty(d)
     U = np.empty(d)
@@ -427,9 +410,16 @@ def residual_rms(dim, n, C, mu, v, w, hdot):
     for k in range(n):
         relative_velocity(dim, C, k, v, w, hdot, u, U)
         pn = C.P[k, 0]
-        res_sq += law_residual_sq(pn, C.P[k, 1], C.P[k, 2] if d == 3 else 0.0, u[0] - C.target[k, 0],
-                                  u[1] + C.target[k, 1], (u[2] + C.target[k, 2]) if d == 3 else 0.0, C.wn[k],
-                                  C.wt[k], mu, d)
+        un = u[0] - C.target[k, 0]
+        u1 = u[1] + C.target[k, 1]
+        u2 = (u[2] + C.target[k, 2]) if d == 3 else 0.0
+        p2 = C.P[k, 2] if d == 3 else 0.0
+        if velocity:
+            dn, d1, d2 = law_change(pn, C.P[k, 1], p2, un, u1, u2, C.wn[k], C.wt[k], mu, d)
+            x = dn / C.wn[k]
+            res_sq += x * x + (d1 * d1 + d2 * d2) / (C.wt[k] * C.wt[k])
+        else:
+            res_sq += law_residual_sq(pn, C.P[k, 1], p2, un, u1, u2, C.wn[k], C.wt[k], mu, d)
         if pn > 0.0:
             sum_pn += pn
             n_pos += 1
