@@ -80,6 +80,9 @@ class Simulation(_Model):
     dimension: Literal[2, 3] = Field(2, description="2 (disks) or 3 (spheres)")
     seed: Annotated[int, Field(ge=0)] = Field(1, description="all randomness comes from here")
     dt: PositiveFloat = Field(description="time step [s] (a stage may override it)")
+    gravity: list[FiniteFloat] | None = Field(
+        None, description="body force per unit mass [m/s^2], one entry per axis; needs [walls] (off by default)"
+    )
 
 
 # --------------------------------------------------------------------------- [particles]
@@ -302,6 +305,81 @@ class Output(_Model):
         return self
 
 
+# --------------------------------------------------------------------------- [walls]
+#: the axis that walls bound: the last one (y in 2D, z in 3D), the only axis whose real coordinate depends on its
+#: reduced coordinate alone in an upper-triangular h (y = h_yy s_y in 2D, z = h_zz s_z in 3D)
+WALL_NAMES = ("bottom", "top")
+#: the cell components that the walls replace (the bounded axis's row and column), per dimension
+WALL_REPLACED = {2: ("yy", "xy"), 3: ("zz", "xz", "yz")}
+#: the wall's tangential degrees of freedom, per dimension
+WALL_TANGENTS = {2: ("x",), 3: ("x", "y")}
+
+
+class Walls(_Model):
+    """[walls]: two flat walls bound the last axis (y in 2D, z in 3D); the other axes stay periodic (seed §5).
+    The layer between them is the cell's last axis: h_dd of cell.h, or of the cell that cell.packing_fraction
+    sizes."""
+
+    kind: Literal["flat", "rough"] = Field(
+        "flat", description="flat: planes with their own friction; rough: each plane carries a layer of grains "
+                            "glued to it, drawn from particles.radius (they move with the wall)")
+    friction: NonNegFloat | None = Field(None, description="grain-wall Coulomb coefficient (default: "
+                                                           "contact.friction)")
+    mass: Literal["auto"] | PositiveFloat = Field(
+        "auto", description="each wall's mass [kg] (2D: per unit thickness); 'auto' = the grains' total mass")
+
+
+class WallVelocity(_Model):
+    velocity: FiniteFloat = Field(description="imposed velocity of the wall along this axis [m/s]")
+
+
+class WallStress(_Model):
+    stress: FiniteFloat = Field(description="normal: compressive stress the wall applies to the layer [Pa]; "
+                                            "tangential: shear stress it applies along +axis [Pa]")
+
+
+def _wall_dof_kind(val):
+    if isinstance(val, dict):
+        keys = set(val)
+        if {"stress", "velocity"} <= keys:
+            raise ValueError("gives both velocity and stress: one degree of freedom takes exactly one")
+        if not keys:
+            raise ValueError("is empty: give velocity = ... or stress = ...")
+        bad = sorted(keys - {"stress", "velocity"})
+        if bad:
+            raise ValueError(f"unknown key(s) {', '.join(bad)}: use velocity or stress")
+    elif not isinstance(val, (WallVelocity, WallStress)):
+        raise ValueError("must be a table: { velocity = ... } or { stress = ... }")
+    return val
+
+
+def _wall_dof_tag(val):
+    if isinstance(val, dict):
+        return "stress" if "stress" in val else "velocity"
+    return "stress" if isinstance(val, WallStress) else "velocity"
+
+
+WallDof = Annotated[
+    Annotated[WallVelocity, Tag("velocity")] | Annotated[WallStress, Tag("stress")],
+    Discriminator(_wall_dof_tag),
+    BeforeValidator(_wall_dof_kind),
+]
+
+
+class WallMotion(_Model):
+    """stages.N.walls.bottom / .top: the control of each degree of freedom of one wall in this stage; a degree
+    of freedom not given is held at velocity 0 (a wall does not move unless told)."""
+
+    normal: WallDof = WallVelocity(velocity=0.0)
+    x: WallDof = WallVelocity(velocity=0.0)
+    y: WallDof = WallVelocity(velocity=0.0)
+
+
+class StageWalls(_Model):
+    bottom: WallMotion = WallMotion()
+    top: WallMotion = WallMotion()
+
+
 # --------------------------------------------------------------------------- [[stages]]
 class StressControl(_Model):
     stress: FiniteFloat = Field(description="target Cauchy stress sigma_kl [Pa], compression positive")
@@ -376,6 +454,7 @@ class Stage(_Model):
     dt: PositiveFloat | None = None
     until: Until
     control: dict[str, ControlValue]
+    walls: StageWalls | None = None
     snapshot_every: Annotated[int, Field(ge=0)] | None = None
     snapshot_every_strain: PositiveFloat | None = None
     log_every: Annotated[int, Field(ge=1)] | None = None
@@ -392,6 +471,7 @@ class Case(_Model):
     detection: Detection = Detection()
     solver: Solver = Solver()
     output: Output = Output()
+    walls: Walls | None = None
     stages: list[Stage] = Field(min_length=1)
 
     @model_validator(mode="after")
@@ -428,8 +508,13 @@ class Case(_Model):
                 names.add(st.name)
             if st.snapshot_every is not None and st.snapshot_every_strain is not None:
                 problems.append((where, "give either snapshot_every or snapshot_every_strain, not both"))
+            replaced = WALL_REPLACED[dim] if self.walls is not None else ()
             for comp in st.control:
-                if comp not in comps:
+                if comp in replaced:
+                    problems.append((f"{where}.control.{comp}",
+                                     f"the walls bound the {'yz'[dim - 2]} axis and replace {', '.join(replaced)}: "
+                                     f"remove control.{comp} (control the walls with {where}.walls)"))
+                elif comp not in comps:
                     # the hint names the transpose only where it exists (2D has no zx -> xz to offer)
                     if len(comp) == 2 and comp[::-1] in comps and AXIS[comp[0]] > AXIS[comp[1]]:
                         problems.append((f"{where}.control.{comp}",
@@ -440,7 +525,7 @@ class Case(_Model):
                         problems.append((f"{where}.control.{comp}",
                                          f"unknown component '{comp}' in {dim}D: use {', '.join(comps)}"))
             for comp in comps:
-                if comp not in st.control:
+                if comp not in st.control and comp not in replaced:
                     problems.append((f"{where}.control.{comp}",
                                      f"missing: every component ({', '.join(comps)}) needs stress = ... or "
                                      "strain_rate = ... (no silent default)"))
@@ -449,7 +534,9 @@ class Case(_Model):
                     problems.append((f"{where}.control.{comp}.stress",
                                      f"{c.stress} < 0: cohesionless rigid grains cannot carry a tensile "
                                      "normal stress (compression is positive)"))
-            problems += _check_until(st, where, comps)
+            problems += _check_until(st, where, tuple(c for c in comps if c not in replaced))
+            problems += _check_stage_walls(st, where, dim, self.walls is not None)
+        problems += _check_walls(self)
         if problems:
             raise CaseError(problems)
         return self
@@ -461,6 +548,54 @@ class Case(_Model):
 
     def stage_name(self, k: int) -> str:
         return self.stages[k].name or f"stage{k}"
+
+
+def _check_stage_walls(st: Stage, where: str, dim: int, walls: bool) -> list[tuple[str, str]]:
+    if st.walls is None:
+        return []
+    if not walls:
+        return [(f"{where}.walls", "this case has no [walls] table: add one, or remove the stage's walls")]
+    probs = []
+    for name in WALL_NAMES:
+        m = getattr(st.walls, name)
+        if dim == 2 and "y" in m.model_fields_set:
+            probs.append((f"{where}.walls.{name}.y", "in 2D the walls bound y: their tangential axis is x "
+                                                     "(use normal and x)"))
+    return probs
+
+
+def _check_walls(case) -> list[tuple[str, str]]:
+    """The [walls] rules that need the rest of the case (walls.gap / cell / solver / gravity)."""
+    dim = case.simulation.dimension
+    probs = []
+    g = case.simulation.gravity
+    if g is not None:
+        if len(g) != dim:
+            probs.append(("simulation.gravity", f"needs {dim} entries in {dim}D (one per axis), got {len(g)}"))
+        if case.walls is None:
+            probs.append(("simulation.gravity", "a fully periodic cell has nothing to hold the weight: gravity "
+                                                "needs [walls]"))
+    if case.walls is None:
+        return probs
+    if case.cell.h is not None and len(case.cell.h) == dim and all(len(r) == dim for r in case.cell.h):
+        hb = case.cell.h
+        off = [(r, c) for r in range(dim) for c in range(r + 1, dim) if (r == dim - 1 or c == dim - 1)
+               and hb[r][c] != 0.0]
+        if off:
+            probs.append(("cell.h", "with [walls] the bounded (last) axis is not tilted: h entries "
+                                    + ", ".join(f"[{r}][{c}]" for r, c in off) + " must be 0"))
+    sv = case.solver
+    if sv.method != "nlgs":
+        probs.append(("solver.method", f"'{sv.method}' does not take walls yet: use 'nlgs'"))
+    if sv.threads != 1:
+        probs.append(("solver.threads", "the strip-parallel sweep does not take walls yet: use 1"))
+    if sv.overlap_correction != "velocity":
+        probs.append(("solver.overlap_correction", "the position correction does not take walls yet: use "
+                                                   "'velocity'"))
+    if case.particles.from_ is not None:
+        probs.append(("particles.from", "a case with [walls] starts from a generated sample (a saved state "
+                                        "holds no walls yet): give particles.count and cell.*"))
+    return probs
 
 
 def _check_h(h, dim) -> list[tuple[str, str]]:

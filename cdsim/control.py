@@ -84,7 +84,9 @@ class CellControl:
         sc, ec = [], []
         for comp in COMPONENTS[dim]:
             k, l = component_index(comp)
-            ctrl = stage.control[comp]
+            ctrl = stage.control.get(comp)   # absent: a component the walls replace (held, rate 0)
+            if ctrl is None:
+                continue
             if isinstance(ctrl, StressControl):
                 mask[k, l] = 1.0
                 target[k, l] = ctrl.stress

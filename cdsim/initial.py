@@ -27,6 +27,7 @@ from cdsim.io.checkpoint import NotAStateError, load_state
 from cdsim.io.packing_formats import PackingFormatError, deep_overlaps, packing_format, read_packing
 from cdsim.state import Energy, PairList, SimState, angular_array, grain_mass_inertia
 from cdsim.step import AUTO_MARGIN
+from cdsim.walls import auto_wall_mass, box_room, glued_layer, layer_problems, place_in_layer
 
 #: most grains a generated sample may have (memory: about 1 kB per grain over all arrays)
 MAX_COUNT = 10 ** 8
@@ -161,6 +162,16 @@ def feasibility_problems(case: Case, base_dir: Path | None = None) -> list[tuple
             where = "cell.packing_fraction"
         vol = float(np.sum(np.pi * radius ** 2 if dim == 2 else 4 / 3 * np.pi * radius ** 3))
         phi = vol / float(np.linalg.det(h))
+        if case.walls is not None:
+            # the layer: the gap rule, and the gas is generated one largest diameter thinner (_layer_sample);
+            # the width rule below is for the periodic axes, in the box (cdsim/walls.py)
+            gap = float(h[dim - 1, dim - 1])
+            bad = layer_problems(case, radius, gap)
+            if bad:
+                return bad
+            phi *= gap / (gap - 2.0 * float(radius.max()) * (3.0 if case.walls.kind == "rough" else 1.0))
+            h = h.copy()
+            h[dim - 1, dim - 1] = gap + 2.0 * box_room(gap, float(radius.max()))
         from cdsim.config import MAX_GENERATED_PACKING_FRACTION
 
         if phi > MAX_GENERATED_PACKING_FRACTION[dim]:
@@ -176,7 +187,7 @@ def feasibility_problems(case: Case, base_dir: Path | None = None) -> list[tuple
         problems.append((where, f"the cell is {ws} wide but must be at least {needs} (two largest "
                                 f"diameters {4 * radius.max():.4g} + search margin {margin:.4g}): use more "
                                 "grains or a larger cell"))
-    else:
+    elif case.walls is None:
         problems += _shear_width_problems(case, h, need, where)
     return problems
 
@@ -287,14 +298,22 @@ def initial_state(case: Case, base_dir: Path | None = None) -> SimState:
             sample_radii(case.particles.radius, case.particles.count, np.random.default_rng(case.simulation.seed))
         except GenerationError as e:
             raise CaseError([("particles.radius", str(e))]) from None
+        where = "cell.h" if case.cell.h is not None else "cell.packing_fraction"
+        walls = None
         try:
-            radius, h, s = generate_sample(case.particles.radius, case.particles.count, dim, case.simulation.seed,
-                                           packing_fraction=case.cell.packing_fraction,
-                                           h=None if case.cell.h is None else np.array(case.cell.h, float))
+            if case.walls is None:
+                radius, h, s = generate_sample(case.particles.radius, case.particles.count, dim,
+                                               case.simulation.seed, packing_fraction=case.cell.packing_fraction,
+                                               h=None if case.cell.h is None else np.array(case.cell.h, float))
+            else:
+                radius, h, s, walls = _layer_sample(case)
         except GenerationError as e:
-            raise CaseError([("cell.h" if case.cell.h is not None else "cell.packing_fraction", str(e))]) from None
+            raise CaseError([(where, str(e))]) from None
         n = radius.shape[0]
         mass, inertia = grain_mass_inertia(radius, case.particles.density, dim)
+        if walls is not None:
+            nm = walls.n_mobile
+            walls.mass = auto_wall_mass(mass[:nm]) if case.walls.mass == "auto" else float(case.walls.mass)
         v = np.zeros((n, dim))
         if case.particles.velocity_rms > 0:
             # a separate stream, so that the sample does not depend on whether velocities are drawn
@@ -307,11 +326,38 @@ def initial_state(case: Case, base_dir: Path | None = None) -> SimState:
             dim=dim, s=s, v=v, w=w, radius=radius, mass=mass, inertia=inertia, ids=np.arange(n, dtype=np.int64),
             image=np.zeros((n, dim), np.int64), disp=np.zeros((n, dim)), h=h.copy(), hdot=np.zeros((dim, dim)),
             T_acc=np.eye(dim, dtype=np.int64), h0_run=h.copy(), h0_stage=h.copy(), h_ref=h.copy(),
-            pairs=PairList.empty(dim, 16),
+            pairs=PairList.empty(dim, 16), walls=walls,
         )
     st.cell_mass = (auto_cell_mass(st.mass, st.radius, st.h) * case.cell.mass_scale
                     if case.cell.mass == "auto" else float(case.cell.mass))
     return st
+
+
+def _layer_sample(case: Case):
+    """(radius, box h, s, walls) of a generated gas between two walls: the layer is the cell of cell.h or
+    cell.packing_fraction (its last axis the gap), the gas generated in it less one largest diameter so that
+    no grain touches a wall (cdsim/walls.py: place_in_layer). Raises CaseError on a gap under two largest
+    diameters."""
+    dim = case.dim
+    radius = sample_radii(case.particles.radius, case.particles.count, np.random.default_rng(case.simulation.seed))
+    h_layer = (np.array(case.cell.h, float) if case.cell.h is not None
+               else cell_for_packing_fraction(radius, dim, case.cell.packing_fraction))
+    gap = float(h_layer[dim - 1, dim - 1])
+    bad = layer_problems(case, radius, gap)
+    if bad:
+        raise CaseError(bad)
+    rmax = float(radius.max())
+    rough = case.walls.kind == "rough"
+    # the gas keeps clear of the planes (flat) or of the glued layers, at most one largest diameter thick
+    offset = 3.0 * rmax if rough else rmax
+    h_gen = h_layer.copy()
+    h_gen[dim - 1, dim - 1] = gap - 2.0 * offset
+    radius, h_gen, s_gen = generate_sample(case.particles.radius, case.particles.count, dim, case.simulation.seed,
+                                           h=h_gen)
+    glued = ([glued_layer(case.particles.radius, h_layer, case.simulation.seed, w) for w in (0, 1)] if rough
+             else None)
+    radius, s, h, walls = place_in_layer(s_gen, radius, h_layer, float(h_gen[dim - 1, dim - 1]), offset, glued)
+    return radius, h, s, walls
 
 
 def state_from_arrays(positions, radius, h, density: float = 1.0, velocities=None, angular_velocities=None,

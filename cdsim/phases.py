@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cdsim.core import apgd, contact, correction, integrate, sweep
+from cdsim.core import apgd, contact, correction, integrate, sweep, walls
 from cdsim.core.cellbody import clip_cell_rate
 from cdsim.state import CellBody, Contacts, PairList
 
@@ -35,6 +35,36 @@ def narrow_phase(pairs: PairList, C: Contacts, s, v, w, radius, inv_m, inv_I, h,
     return contact.narrow_phase(contact.DIM[s.shape[1]], pairs.n, pairs.pi, pairs.pj, pairs.shift, pairs.P,
                                 pairs.tangent, s, v, w, radius, inv_m, inv_I, h, hinv, hdot0, dt, alert, overlap_tol,
                                 e_n, e_t, mu, cell, C)
+
+
+def wall_narrow_phase(n0, C: Contacts, s, v, w, radius, inv_m, inv_I, h, hdot0, wall_pos, wallP, dt, alert, overlap_tol,
+                      e_n, e_t, mu_wall, mu, cell_on):
+    """Rows n0, ... of C <- the active grain-wall contacts (cdsim/core/walls.py); v, w, inv_m (per axis), inv_I:
+    the solve's arrays with the two walls as bodies N, N + 1. Returns (rows, min gap, n_impacting)."""
+    ng = wallP.shape[0]           # the mobile grains (the glued ones of rough walls follow them)
+    nb = v.shape[0] - 2           # the first wall body
+    return walls.wall_narrow_phase(contact.DIM[s.shape[1]], n0, ng, nb, s, v, w, radius, inv_m, inv_I, h, hdot0,
+                                   wall_pos, wallP, dt, alert, overlap_tol, e_n, e_t, mu_wall, mu, cell_on, C)
+
+
+def store_wall_warm_start(n0, n1, C: Contacts, wallP) -> None:
+    walls.store_wall_warm_start(contact.DIM[wallP.shape[2]], n0, n1, C, wallP)
+
+
+def wall_impulses(n, nb, C: Contacts, out) -> None:
+    """out (2, d) <- the grains' impulse on each wall over the step (world frame); nb: the first wall body."""
+    walls.wall_impulses(contact.DIM[out.shape[1]], n, nb, C, out)
+
+
+def glue_contacts(n, nm, nb, glued_wall, C: Contacts, with_J: bool, inv_m) -> int:
+    """Rough walls: glued grains (index >= nm) become their wall's body (its compliance from inv_m, per axis,
+    added to the local W); glued-glued rows dropped."""
+    return walls.glue_contacts(contact.DIM[C.ds.shape[1]], n, nm, nb, glued_wall, C, with_J, inv_m)
+
+
+def wall_crossings(ng, s, h, wall_pos, radius):
+    """(grain centres beyond a wall, smallest centre-to-wall distance / radius) over the first ng grains."""
+    return walls.wall_crossings(contact.DIM[s.shape[1]], ng, s, h, wall_pos, radius)
 
 
 def warm_start(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody) -> None:

@@ -88,6 +88,6 @@ def renumber_by_bin(st):
 def spatially_ordered(st):
     """The state a fresh run starts from: st renumbered by bin when it has >= SPATIAL_ORDER_MIN grains,
     else st itself (module doc)."""
-    if st.n < SPATIAL_ORDER_MIN:
-        return st
+    if st.n < SPATIAL_ORDER_MIN or st.walls is not None:   # (walls: their per-grain warm starts and the glued
+        return st                                          # grains' place at the end are not renumbered yet)
     return renumber_by_bin(st)

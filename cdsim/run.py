@@ -35,6 +35,7 @@ from cdsim.io.checkpoint import save_state
 from cdsim.io.csvlog import CsvLog
 from cdsim.state import Energy, SimState
 from cdsim.step import Stepper, StepReport
+from cdsim.walls import WallControl
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_LIMIT = 0, 1, 2, 3
 EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -53,7 +54,21 @@ class RunFailure(Exception):
     """The run cannot go on (exit code 1); the message names the step, the quantity and the likely cause."""
 
 
-def log_columns(dim: int) -> list[str]:
+def wall_columns(dim: int) -> list[str]:
+    """The log's wall columns (cases with [walls]): per wall its position along the bounded axis, its velocity
+    and displacement per axis, the compressive normal stress it applies to the layer and the shear stress
+    along each tangential axis (force per unit area on the layer along +axis); the gap; the works."""
+    from cdsim.config import WALL_NAMES, WALL_TANGENTS
+
+    cols = []
+    for name in WALL_NAMES:
+        cols += [f"wall_{name}_position", f"wall_{name}_normal_velocity", f"wall_{name}_normal_stress"]
+        for t in WALL_TANGENTS[dim]:
+            cols += [f"wall_{name}_velocity_{t}", f"wall_{name}_displacement_{t}", f"wall_{name}_shear_{t}"]
+    return cols + ["wall_gap", "work_walls", "work_gravity"]
+
+
+def log_columns(dim: int, walls: bool = False) -> list[str]:
     comps = list(COMPONENTS[dim])
     cols = ["step", "time", "stage", "stage_index"]
     cols += [f"strain_{c}" for c in comps] + ["volumetric_strain"]
@@ -64,8 +79,10 @@ def log_columns(dim: int) -> list[str]:
              "translational_energy", "cell_kinetic_energy"]
     cols += [f"h_{c}" for c in comps] + [f"strain_rate_{c}" for c in comps]
     cols += ["rate_limited", "remaps", "rebuilds", "work_stress", "work_strain", "dissipation_friction",
-             "dissipation_inelastic", "dissipation_cell", "work_correction", "wall_time", "event"]
-    return cols
+             "dissipation_inelastic", "dissipation_cell", "work_correction"]
+    if walls:
+        cols += wall_columns(dim)
+    return cols + ["wall_time", "event"]
 
 
 @dataclass
@@ -210,6 +227,27 @@ class Run:
                    rate_limited=rep.rate_limited, remaps=st.n_remaps, rebuilds=st.n_rebuilds,
                    wall_time=time.perf_counter() - self.t_start, event=event)
         row.update(st.energy_stage.as_dict())
+        if st.walls is not None:
+            row.update(self._wall_row(st, rep))
+        return row
+
+    def _wall_row(self, st: SimState, rep: StepReport) -> dict:
+        from cdsim.config import AXIS, WALL_NAMES, WALL_TANGENTS
+
+        d = self.dim
+        ws = st.walls
+        tr = rep.wall_traction if rep.wall_traction is not None else np.zeros((2, d))
+        row = {"wall_gap": ws.gap}
+        for w, name in enumerate(WALL_NAMES):
+            row[f"wall_{name}_position"] = float(ws.pos[w])
+            row[f"wall_{name}_normal_velocity"] = float(ws.vel[w, d - 1])
+            # compressive: the bottom wall pushes the layer along +axis, the top one along -axis
+            row[f"wall_{name}_normal_stress"] = float(tr[w, d - 1] if w == 0 else -tr[w, d - 1])
+            for t in WALL_TANGENTS[d]:
+                a = AXIS[t]
+                row[f"wall_{name}_velocity_{t}"] = float(ws.vel[w, a])
+                row[f"wall_{name}_displacement_{t}"] = float(ws.disp[w, a])
+                row[f"wall_{name}_shear_{t}"] = float(tr[w, a])
         return row
 
     def _snapshot(self, st: SimState, stage_index: int) -> None:
@@ -376,7 +414,7 @@ class Run:
         from cdsim.io.snapshots import SnapshotWriter
 
         try:
-            self.log = CsvLog(out / "log.csv", log_columns(dim), resume_after_step=resume_after)
+            self.log = CsvLog(out / "log.csv", log_columns(dim, case.walls is not None), resume_after_step=resume_after)
             self.snaps = SnapshotWriter(out, dim, resume_after_step=resume_after)
         except (OSError, ValueError, KeyError) as e:
             if not resuming:
@@ -403,7 +441,7 @@ class Run:
         for k in range(st.stage, len(case.stages)):
             stage = case.stages[k]
             control, dt = stage_control(case, k, st.radius, st.cell_mass)
-            self.stepper.set_stage(control, dt)
+            self.stepper.set_stage(control, dt, WallControl.from_stage(stage, dim) if case.walls else None)
             if st.stage != k or st.stage_step == 0:
                 st.stage = k
                 st.stage_step = 0
@@ -606,6 +644,11 @@ def _equilibrium(rep: StepReport, control: CellControl, u, st: SimState, pref: f
     out: a rattler keeps its spin forever in CD (no contact, no rolling resistance) without any bearing
     on the mechanical equilibrium of the packing."""
     p_ref = pref
+    if p_ref <= 0.0 and stepper.wall_control is not None:
+        # no stress-controlled cell component: the walls' imposed normal stresses set the scale
+        wc = stepper.wall_control
+        normal = np.abs(wc.value[:, st.dim - 1])[wc.stress[:, st.dim - 1]]
+        p_ref = float(normal.mean()) if normal.size else 0.0
     if p_ref <= 0.0:
         p_ref = abs(stress_invariants(rep.sigma)[0])
         if p_ref <= 0.0:
@@ -613,8 +656,18 @@ def _equilibrium(rep: StepReport, control: CellControl, u, st: SimState, pref: f
     for k, l in control.stress_comps:
         if abs(rep.sigma[k, l] - control.target[k, l]) > u.stress_tolerance * p_ref:
             return False
+    wc = stepper.wall_control
+    if wc is not None and rep.wall_traction is not None:
+        # every stress-controlled wall degree of freedom carries its target too (normal: compressive, so the
+        # top wall's traction along +axis is minus its stress)
+        a = st.dim - 1
+        got = rep.wall_traction.copy()
+        got[1, a] = -got[1, a]
+        if np.any(np.abs(got - wc.value)[wc.stress] > u.stress_tolerance * p_ref):
+            return False
     dmean = 2.0 * float(st.radius.mean())
-    return rep.translational_energy / st.n <= u.kinetic_tolerance * p_ref * dmean ** st.dim
+    n_mobile = st.n if st.walls is None else st.walls.n_mobile   # (rough walls: glued grains move with the wall)
+    return rep.translational_energy / n_mobile <= u.kinetic_tolerance * p_ref * dmean ** st.dim
 
 
 #: divergence guard: an overlap deeper than this fraction of the smallest radius stops the run
@@ -644,6 +697,10 @@ def _divergence(st: SimState, rep: StepReport, dt: float) -> tuple[str, str, str
                 f"det h = {det:.3g})",
                 "an imposed strain rate with |rate| dt >= 1, or a stress-controlled cell far too light "
                 "(cell.mass) with cell.max_strain_rate raised")
+    if rep.wall_crossings:
+        return ("the walls", f"were crossed: {rep.wall_crossings} grain centre(s) lie beyond a wall",
+                "contacts with a wall closing faster than the solver holds them: dt too large for the wall's "
+                "speed, or too few iterations (solver.max_iterations, solver.tolerance)")
     rmin = float(st.radius.min())
     if rep.max_overlap > GUARD_OVERLAP * rmin:
         d = 2.0 * float(st.radius.mean())

@@ -97,6 +97,10 @@ class Energy:
     # it gives the grains: an input of the balance), or the split-impulse position correction's (outside the
     # balance: it moves positions, no velocity; core/correction.py)
     work_correction: float = 0.0
+    # work of the walls' contact impulses on the grains (-sum_w impulse on wall w . its end velocity: the part of
+    # -sum P.u that the walls put in, not dissipation) and of gravity (the kinetic energy of its velocity kicks)
+    work_walls: float = 0.0
+    work_gravity: float = 0.0
 
     def add(self, other: Energy) -> None:
         for k in self.__dataclass_fields__:
@@ -151,6 +155,8 @@ class SimState:
     energy_stage: Energy = field(default_factory=Energy)
     ke_stage0: float = 0.0     # particle + cell kinetic energy at the start of the stage
     ke_run0: float = 0.0
+    # the two walls of a case with [walls] (cdsim/walls.py: WallState), else None
+    walls: object = None
 
     @property
     def n(self) -> int:

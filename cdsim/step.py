@@ -30,6 +30,7 @@ from cdsim.core.cellbody import clip_cell_rate
 from cdsim.core.sweep import RULES, strip_blocks
 from cdsim.detect import Detector, unlisted_gap_bound
 from cdsim.state import Contacts, Energy, SimState, grain_volume
+from cdsim.walls import WallControl, layer_volume, wall_area
 
 #: floor of the automatic alert distance, as a fraction of the mean radius
 ALERT_FLOOR = 0.1
@@ -92,6 +93,10 @@ class StepReport:
     rate_limited: bool
     alert: float
     drift: float             # centre-of-mass velocity removed after the solve (round-off only) [m/s]
+    # walls (cases with [walls]): the force per unit area each wall exerts on the layer (2, d) [Pa], world axes
+    # (wall_traction[w, d-1] > 0: pushes along +axis), and the number of grain centres found beyond a wall
+    wall_traction: np.ndarray | None = None
+    wall_crossings: int = 0
 
 
 class Stepper:
@@ -160,6 +165,32 @@ class Stepper:
         self.apgd_work = None   # cpu_phases.APGDWork, sized with the contact capacity (method apgd)
         self.control: CellControl | None = None
         self.dt = float(case.simulation.dt)
+        # gravity (simulation.gravity, cases with walls only): a kick dt g of the free velocities
+        g = case.simulation.gravity
+        self.gravity = None if g is None else np.array(g, float)
+        # walls (cdsim/walls.py): the solve runs on arrays that hold the grains then the two walls as bodies
+        # N, N + 1, with a per-axis inverse mass and a per-contact friction coefficient (core/bodies.py); a scene
+        # without walls solves on the state's own arrays, with the kernels it always ran
+        self.walls_on = case.walls is not None
+        self.wall_control: WallControl | None = None
+        # the mobile grains: all of them, but rough walls' glued grains, the last ones (cdsim/walls.py); glued
+        # grains are immovable in the narrow phase's W and become their wall's body in the solve
+        self.nm = n if state.walls is None else int(state.walls.n_mobile)
+        self.glued = self.nm < n
+        if self.glued:
+            self.inv_mass[self.nm:] = 0.0
+            self.inv_inertia[self.nm:] = 0.0
+        if self.walls_on:
+            self.mu_wall = float(self.mu if case.walls.friction is None else case.walls.friction)
+            self.tangential = self.mu != 0.0 or self.mu_wall != 0.0
+            self.v_ext = np.zeros((n + 2, self.dim))
+            self.w_ext = np.zeros((n + 2, 3))
+            self.inv_m_ext = np.zeros((n + 2, self.dim))
+            self.inv_m_ext[:n] = self.inv_mass[:, None]
+            self.inv_I_ext = np.zeros(n + 2)
+            self.inv_I_ext[:n] = self.inv_inertia
+            self.mu_contacts = np.zeros(self.contacts.capacity)
+            self.wall_imp = np.zeros((2, self.dim))
 
     def _ensure_capacity(self, n_pairs: int, with_cell: bool) -> None:
         C = self.contacts
@@ -168,12 +199,21 @@ class Stepper:
         elif with_cell and C.J.shape[0] < C.capacity:
             C = C._replace(J=np.zeros((C.capacity, self.dim, self.dim)))
         self.contacts = C
+        if self.walls_on and self.mu_contacts.shape[0] < C.capacity:
+            self.mu_contacts = np.zeros(C.capacity)
         if self.threads > 1 and self.perm.shape[0] < C.capacity:
             self.perm = np.zeros(C.capacity, np.int64)
 
-    def set_stage(self, control: CellControl, dt: float) -> None:
+    def set_stage(self, control: CellControl, dt: float, walls: WallControl | None = None) -> None:
         self.control = control
         self.dt = float(dt)
+        self.wall_control = walls
+        if self.walls_on and walls is None:
+            raise ValueError("a case with walls needs the stage's WallControl")
+
+    def volume(self, st: SimState) -> float:
+        """The volume the stress and the packing fraction refer to: the cell's, or the layer between the walls."""
+        return layer_volume(st.h, st.walls) if self.walls_on else volume(st.h)
 
     # ------------------------------------------------------------------ the step
     def step(self, st: SimState) -> StepReport:
@@ -183,13 +223,16 @@ class Stepper:
         d = self.dim
         h = st.h
         hinv = inverse(h)
-        V = volume(h)
+        V = self.volume(st)
         pairs = st.pairs
         # warm start was stored as impulses of the previous dt: keep the force, rescale the impulse
         if st.dt_prev > 0.0 and st.dt_prev != dt and pairs.n:
             pairs.P[:pairs.n] *= dt / st.dt_prev
         K0 = np.zeros((d, d))
-        ke_t0, ke_r0, _, vmax = B.kinetic(st.v, st.w, st.mass, st.inertia, K0)
+        nm = self.nm
+        ke_t0, ke_r0, _, vmax = B.kinetic(st.v[:nm], st.w[:nm], st.mass[:nm], st.inertia[:nm], K0)
+        if self.walls_on:
+            vmax = max(vmax, float(np.abs(st.walls.vel).max()))
         hdot0 = st.hdot
         L0 = hdot0 @ hinv
         # ---- 3. alert distance and neighbour list
@@ -214,7 +257,7 @@ class Stepper:
             rebuilt = True
         # ---- 1. cell: strain-controlled rates imposed, stress-controlled predicted (explicit kinetic part)
         cell_on = ctl.any_stress
-        self._ensure_capacity(pairs.n, cell_on)
+        self._ensure_capacity(pairs.n + (2 * st.n if self.walls_on else 0), cell_on)
         C = self.contacts
         cell = ctl.body(ctl.free_hdot(hdot0, K0, V, h, hinv, dt), ctl.bounds(h))
         # ---- narrow phase and local problems (left velocities with the start-of-step hdot)
@@ -222,16 +265,48 @@ class Stepper:
                                                 self.inv_inertia, h, hinv, hdot0, dt, alert,
                                                 self.velocity_allowance,
                                                 self.e_n, self.e_t, self.mu, cell)
-        # ---- 2. free velocities, then the warm start applied as impulses
+        ws = st.walls
+        if self.walls_on:
+            # the walls as bodies N, N + 1 of the solve, with their start-of-step velocities (left velocities)
+            N = st.n
+            wc = self.wall_control
+            self.v_ext[:N] = st.v
+            self.v_ext[N:] = ws.vel
+            self.w_ext[:N] = st.w
+            self.inv_m_ext[N:] = wc.inv_mass(ws.mass)
+        if self.glued:
+            n_act = B.glue_contacts(n_act, nm, st.n, ws.glued_wall, C, cell_on, self.inv_m_ext)
+        n_grain_contacts = n_act
+        if self.walls_on:
+            self.mu_contacts[:n_act] = self.mu
+            n_w, min_gap_w, n_imp_w = B.wall_narrow_phase(
+                n_act, C, st.s, self.v_ext, self.w_ext, st.radius, self.inv_m_ext, self.inv_I_ext, h, hdot0, ws.pos,
+                ws.P, dt, alert, self.velocity_allowance, self.e_n, self.e_t, self.mu_wall, self.mu_contacts, cell_on)
+            n_act += n_w
+            n_imp += n_imp_w
+            min_gap0 = min(min_gap0, min_gap_w)
+        # ---- 2. free velocities (and gravity's kick), then the warm start applied as impulses
         B.free_velocities(st.v, L0, dt)
+        ke_kick = 0.0
+        if self.gravity is not None:
+            vm = st.v[:nm]
+            ke_before = 0.5 * float(np.dot(st.mass[:nm], np.einsum("ij,ij->i", vm, vm)))
+            vm += dt * self.gravity
+            ke_kick = 0.5 * float(np.dot(st.mass[:nm], np.einsum("ij,ij->i", vm, vm))) - ke_before
         self.v_free[:] = st.v
         self.w_free[:] = st.w
+        if self.walls_on:
+            self.v_ext[:N] = st.v
+            self.v_ext[N:] = wc.free_velocity(ws.vel, ws.mass, wall_area(h), dt)
+            sv, sw, s_im, s_iI, s_mu = self.v_ext, self.w_ext, self.inv_m_ext, self.inv_I_ext, self.mu_contacts
+        else:
+            sv, sw, s_im, s_iI, s_mu = st.v, st.w, self.inv_mass, self.inv_inertia, self.mu
         # the flow rule's bound for this step, from the warm start (before it is applied: the same numbers
         # after a resume)
-        tol = (flow_bound(self.tol, n_act, C, ke_t0, st.mass, L0, self.d_mean, V, dt) if self.flow_rule
+        tol = (flow_bound(self.tol, n_act, C, ke_t0, st.mass[:nm], L0, self.d_mean, V, dt) if self.flow_rule
                else self.tol)
         self.step_tolerance = tol
-        B.warm_start(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell)
+        B.warm_start(n_act, C, sv, sw, s_im, s_iI, cell)
         # ---- 5. nonlinear Gauss-Seidel, the cell one more body of the sweep
         if self.threads > 1:
             # strips of grains swept concurrently: exact GS sweeps without a stress-controlled cell; with one,
@@ -242,15 +317,15 @@ class Stepper:
                                         self.tangential, order=self.perm[:n_act],
                                         blocks=(self.bstart, self.threads, self.part))
         elif self.method == "newton":
-            iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
+            iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, newton=True)
         elif self.method == "apgd":
             if self.apgd_work is None or not self.apgd_work.fits(C.capacity, st.n):
                 self.apgd_work = cpu_phases.APGDWork(d, C.capacity, st.n)
-            iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
+            iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, apgd_work=self.apgd_work)
         else:
-            iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
+            iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential)
         hdot = cell.hdot
@@ -258,8 +333,28 @@ class Stepper:
         # ---- report of the solved step
         Mc = np.zeros((d, d))
         (res_sq, res_max, sum_pn, n_pos, sum_pu, d_fric, min_end_gap, n_slide, pull_work) = B.contact_report(
-            n_act, C, self.mu, st.v, st.w, hdot, dt, Mc)
-        B.store_warm_start(n_act, C, pairs)
+            n_act, C, s_mu, sv, sw, hdot, dt, Mc)
+        B.store_warm_start(n_grain_contacts, C, pairs)
+        work_walls = 0.0
+        traction = None
+        n_pos_walls = 0
+        if self.walls_on:
+            st.v[:nm] = self.v_ext[:nm]
+            st.w[:nm] = self.w_ext[:nm]
+            ws.vel = self.v_ext[N:].copy()
+            if self.glued:   # glued grains move with their wall
+                st.v[nm:] = ws.vel[ws.glued_wall]
+                st.w[nm:] = 0.0
+            B.store_wall_warm_start(n_grain_contacts, n_act, C, ws.P)
+            B.wall_impulses(n_act, N, C, self.wall_imp)
+            on_wall = (C.i[:n_act] >= N) | (C.j[:n_act] >= N)
+            n_pos_walls = int(np.count_nonzero(on_wall & (C.P[:n_act, 0] > 0.0)))
+            if self.glued:
+                self._glue_moment(st, C, n_grain_contacts, on_wall[:n_grain_contacts], Mc)
+            # the walls' contact work on the grains: -sum P.u of a wall contact holds -P.V_wall (module doc of
+            # cdsim/core/walls.py), energy put in by the wall, not dissipated
+            work_walls = -float(np.sum(self.wall_imp * ws.vel))
+            traction = -self.wall_imp / (dt * wall_area(h))
         mean_pn = sum_pn / n_pos if n_pos else 0.0
         if mean_pn > 0.0:
             residual = float(np.sqrt(res_sq / n_pos) / mean_pn)
@@ -268,10 +363,19 @@ class Stepper:
             residual = 0.0 if res_sq == 0.0 else float("inf")
             residual_max = residual
         # ---- energy terms of this step (README, "Energy bookkeeping"; cdsim/control.py)
-        jump = B.velocity_jump(st.v, st.w, self.v_free, self.w_free, st.mass, st.inertia)
+        jump = B.velocity_jump(st.v[:nm], st.w[:nm], self.v_free[:nm], self.w_free[:nm], st.mass[:nm],
+                               st.inertia[:nm])
         # the velocity pull-back's work (pull_work = sum P_n c_pull >= 0) is energy the correction gives the
         # grains, booked as work_correction and not as negative dissipation (-sum P.u holds -P_n c_pull)
-        d_total = -sum_pu + jump + pull_work
+        d_total = -sum_pu + jump + pull_work - work_walls
+        # gravity's work along the motion, dt sum m g . v(t+dt) (positions advance with the end velocities: the
+        # exact loss of potential energy), not the kinetic energy of its kick: a packing at rest under gravity
+        # takes the kick back through its contacts every step and neither works nor dissipates; the difference
+        # (1/2 m g^2 dt^2 per free-falling grain) is the scheme's own numerical dissipation
+        work_gravity = 0.0
+        if self.gravity is not None:
+            work_gravity = dt * float(np.dot(st.mass[:nm], st.v[:nm] @ self.gravity))
+            d_total -= ke_kick - work_gravity
         M_int = Mc / dt + K0
         e = Energy(
             work_stress=ctl.stress_work(hdot, V, hinv, dt),
@@ -280,9 +384,12 @@ class Stepper:
             dissipation_inelastic=d_total - d_fric,
             dissipation_cell=ctl.dissipation(hdot, hdot0, cell.hdot_raw),
             work_correction=pull_work,
+            work_walls=work_walls,
+            work_gravity=work_gravity,
         )
         # ---- 6. co-moving frame, then positions (with the split-impulse correction: v + v', v unchanged)
-        drift = B.remove_drift(st.v, st.mass)
+        # (with walls the centre of mass moves: the walls and gravity set the frame, nothing is removed)
+        drift = 0.0 if self.walls_on else B.remove_drift(st.v, st.mass)
         h_new = h + dt * hdot
         v_move = st.v
         if self.position_correction:
@@ -298,6 +405,11 @@ class Stepper:
                 v_move = self.v_pos
                 h_new = h_new + dt * self.corr_work.hdotc
         B.integrate_positions(st.s, v_move, inverse(h_new), dt, self.wraps, st.image, st.disp, pairs)
+        crossings = 0
+        if self.walls_on:
+            ws.pos = ws.pos + dt * ws.vel[:, d - 1]
+            ws.disp = ws.disp + dt * ws.vel
+            crossings = int(B.wall_crossings(nm, st.s, h_new, ws.pos, st.radius)[0])
         # ---- 7. modular remap
         remapped = False
         if self.case.cell.remap:
@@ -322,17 +434,37 @@ class Stepper:
         # ---- 8. observables
         sigma = M_int / V
         K1 = np.zeros((d, d))
-        ke_t1, ke_r1, _, _ = B.kinetic(st.v, st.w, st.mass, st.inertia, K1)
+        ke_t1, ke_r1, _, _ = B.kinetic(st.v[:nm], st.w[:nm], st.mass[:nm], st.inertia[:nm], K1)
         return StepReport(
             iterations=int(iters), converged=bool(conv), criterion=float(crit), residual=residual,
             residual_max=residual_max, n_active=int(n_act), n_contacts=int(n_pos), n_sliding=int(n_slide),
-            n_impacting=int(n_imp), coordination=2.0 * n_pos / st.n,
+            n_impacting=int(n_imp), coordination=(2.0 * n_pos - n_pos_walls) / nm,
             max_overlap=float(max(0.0, -min_end_gap)) if n_act else 0.0, sigma=sigma,
             kinetic_energy=float(ke_t1 + ke_r1), translational_energy=float(ke_t1),
             cell_kinetic_energy=ctl.cell_kinetic_energy(st.hdot),
             energy=e, rebuilt=rebuilt, remapped=remapped, rate_limited=rate_limited, alert=float(alert),
-            drift=float(drift),
+            drift=float(drift), wall_traction=traction, wall_crossings=crossings,
         )
 
+    def _glue_moment(self, st: SimState, C: Contacts, n: int, glued_rows: np.ndarray, M: np.ndarray) -> None:
+        """Rough walls: add to the impulse moment M the glue's term of every glued grain g, q_g (x) r_g n_g, with
+        q_g the impulse the mobile grains put on g (the glue takes it back: the grain is at rest on its wall)
+        and n_g the normal from g towards its plane, so that the mean stress over the layer between the two
+        planes is that of all the bodies in it (the Love-Weber sum over mobile and glued grains), which at
+        rest equals the walls' normal stress (tests/test_walls.py). Rows of glued grains only (tens)."""
+        k = np.nonzero(glued_rows)[0]
+        if k.size == 0:
+            return
+        N = st.n
+        nm = self.nm
+        pw = np.einsum("kr,kra->ka", C.P[k], C.frame[k])          # impulse of i on j, world axes
+        j_side = C.j[k] >= N
+        p = C.pair[k]
+        g = np.where(j_side, st.pairs.pj[p], st.pairs.pi[p])
+        q = np.where(j_side[:, None], pw, -pw)                     # impulse on the glued grain
+        sign = np.where(st.walls.glued_wall[g - nm] == 0, -1.0, 1.0)
+        a = self.dim - 1
+        M[:, a] += (q * (st.radius[g] * sign)[:, None]).sum(axis=0)
+
     def packing_fraction(self, st: SimState) -> float:
-        return self.vol_grains / volume(st.h)
+        return self.vol_grains / self.volume(st)

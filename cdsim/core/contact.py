@@ -52,6 +52,7 @@ import math
 import numpy as np
 
 from cdsim.core import cellbody, jit
+from cdsim.core.bodies import axis_inv_mass, friction_of
 
 #: the dimension tag every kernel of this module takes first: a tuple of length d, whose length numba knows
 #: at compile time (the loops over d unroll)
@@ -207,11 +208,9 @@ def apply_impulse(dim, C, k, dP, v, w, inv_m, inv_I, pw):
         for r in range(d):
             acc += dP[r] * F[k, r, a]
         pw[a] = acc
-    imj = inv_m[j]
-    imi = inv_m[i]
     for a in range(d):
-        v[j, a] += pw[a] * imj
-        v[i, a] -= pw[a] * imi
+        v[j, a] += pw[a] * axis_inv_mass(inv_m, j, a)
+        v[i, a] -= pw[a] * axis_inv_mass(inv_m, i, a)
     rj = C.rj[k] * inv_I[j]
     ri = C.ri[k] * inv_I[i]
     if d == 2:
@@ -222,6 +221,30 @@ def apply_impulse(dim, C, k, dP, v, w, inv_m, inv_I, pw):
             x = dP[1] * F[k, 2, a] - dP[2] * F[k, 1, a]
             w[j, a] -= rj * x
             w[i, a] -= ri * x
+
+
+@jit
+def set_targets(dim, C, k, g, u, dt, overlap_tol, e_n, e_t):
+    """C.target[k], C.pull[k] of a contact with gap g and left relative velocity u (d,) (module docstring: the
+    predicted-gap law with restitution on impacting contacts). Returns 1 if the contact is impacting, else 0."""
+    d = len(dim)
+    # end-of-step gap >= -overlap_tol: gaps may close, overlaps within the allowance stay as they
+    # are, deeper ones are pushed back to the allowance within the step
+    ge = g + overlap_tol if g < -overlap_tol else (0.0 if g < 0.0 else g)
+    # the same target without the pull-back (an overlap may not grow, nothing more): the difference is
+    # the pull-back's correction velocity, kept for the energy books (contact_report)
+    ge0 = 0.0 if g < 0.0 else g
+    if g + dt * u[0] < 0.0:
+        C.target[k, 0] = max(-e_n * u[0], -ge / dt)
+        C.pull[k] = C.target[k, 0] - max(-e_n * u[0], -ge0 / dt)
+        for r in range(1, d):
+            C.target[k, r] = e_t * u[r]
+        return 1
+    C.target[k, 0] = -ge / dt
+    C.pull[k] = C.target[k, 0] + ge0 / dt
+    for r in range(1, d):
+        C.target[k, r] = 0.0
+    return 0
 
 
 @jit
@@ -278,23 +301,7 @@ def narrow_phase(dim, npairs, pi, pj, pshift, pairP, pairT, s, v, w, radius, inv
         C.rj[k] = rj
         set_frame(dim, C.frame, k, l, dist, pairT[p])
         relative_velocity(dim, C, k, v, w, hdot0, u, U)
-        # end-of-step gap >= -overlap_tol: gaps may close, overlaps within the allowance stay as they
-        # are, deeper ones are pushed back to the allowance within the step
-        ge = g + overlap_tol if g < -overlap_tol else (0.0 if g < 0.0 else g)
-        # the same target without the pull-back (an overlap may not grow, nothing more): the difference is
-        # the pull-back's correction velocity, kept for the energy books (contact_report)
-        ge0 = 0.0 if g < 0.0 else g
-        if g + dt * u[0] < 0.0:
-            C.target[k, 0] = max(-e_n * u[0], -ge / dt)
-            C.pull[k] = C.target[k, 0] - max(-e_n * u[0], -ge0 / dt)
-            for r in range(1, d):
-                C.target[k, r] = e_t * u[r]
-            n_imp += 1
-        else:
-            C.target[k, 0] = -ge / dt
-            C.pull[k] = C.target[k, 0] + ge0 / dt
-            for r in range(1, d):
-                C.target[k, r] = 0.0
+        n_imp += set_targets(dim, C, k, g, u, dt, overlap_tol, e_n, e_t)
         wnn = inv_m[i] + inv_m[j]
         wtt = wnn + ri * ri * inv_I[i] + rj * rj * inv_I[j]
         if cell_on:
@@ -415,11 +422,11 @@ def residual_rms(dim, n, C, mu, v, w, hdot, velocity=False):
         u2 = (u[2] + C.target[k, 2]) if d == 3 else 0.0
         p2 = C.P[k, 2] if d == 3 else 0.0
         if velocity:
-            dn, d1, d2 = law_change(pn, C.P[k, 1], p2, un, u1, u2, C.wn[k], C.wt[k], mu, d)
+            dn, d1, d2 = law_change(pn, C.P[k, 1], p2, un, u1, u2, C.wn[k], C.wt[k], friction_of(mu, k), d)
             x = dn / C.wn[k]
             res_sq += x * x + (d1 * d1 + d2 * d2) / (C.wt[k] * C.wt[k])
         else:
-            res_sq += law_residual_sq(pn, C.P[k, 1], p2, un, u1, u2, C.wn[k], C.wt[k], mu, d)
+            res_sq += law_residual_sq(pn, C.P[k, 1], p2, un, u1, u2, C.wn[k], C.wt[k], friction_of(mu, k), d)
         if pn > 0.0:
             sum_pn += pn
             n_pos += 1
@@ -455,10 +462,11 @@ def contact_report(dim, n, C, mu, v, w, hdot, dt, M):
     for k in range(n):
         relative_velocity(dim, C, k, v, w, hdot, u, U)
         pn = C.P[k, 0]
+        mu_k = friction_of(mu, k)
         pull_work += pn * C.pull[k]
         r2 = law_residual_sq(pn, C.P[k, 1], C.P[k, 2] if d == 3 else 0.0, u[0] - C.target[k, 0],
                              u[1] + C.target[k, 1], (u[2] + C.target[k, 2]) if d == 3 else 0.0, C.wn[k], C.wt[k],
-                             mu, d)
+                             mu_k, d)
         res_sq += r2
         if r2 > res_max:
             res_max = r2
@@ -475,7 +483,7 @@ def contact_report(dim, n, C, mu, v, w, hdot, dt, M):
         if pn > 0.0:
             sum_pn += pn
             n_pos += 1
-            if mu > 0.0 and math.sqrt(pt_sq) >= mu * pn * (1.0 - 1e-12) and slip_sq > 0.0:
+            if mu_k > 0.0 and math.sqrt(pt_sq) >= mu_k * pn * (1.0 - 1e-12) and slip_sq > 0.0:
                 n_slide += 1
         sum_pu += pu
         dfric -= tu
@@ -549,7 +557,8 @@ def sweep_reference(dim, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, rela
         if tangential:
             pn, pt1, pt2 = local_solve(pn0, C.P[k, 1], C.P[k, 2] if d == 3 else 0.0, u[0], u[1],
                                        u[2] if d == 3 else 0.0, C.target[k, 0], C.target[k, 1],
-                                       C.target[k, 2] if d == 3 else 0.0, C.wn[k], C.wt[k], mu, relax)
+                                       C.target[k, 2] if d == 3 else 0.0, C.wn[k], C.wt[k], friction_of(mu, k),
+                                       relax)
         else:
             pn = normal_update(pn0, u[0], C.target[k, 0], C.wn[k], relax)
             pt1 = 0.0

@@ -36,6 +36,7 @@ from numba.core.errors import TypingError
 from numba.extending import overload
 
 from cdsim.core import cellbody, jit, pjit
+from cdsim.core.bodies import axis_inv_mass, friction_of
 from cdsim.core.cellbody import CellBody
 from cdsim.core.contact import local_solve, normal_update, scaled_residual, sweep_reference, velocity_residual_rms
 
@@ -77,8 +78,8 @@ def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
         if tangential:
             ut = dvx * tx + dvy * ty - (C.ri[k] * w[i, 2] + C.rj[k] * w[j, 2])
             pt0 = P[k, 1]
-            pn, pt, _ = local_solve(pn0, pt0, 0.0, un, ut, 0.0, tg[k, 0], tg[k, 1], 0.0, C.wn[k], C.wt[k], mu,
-                                    relax)
+            pn, pt, _ = local_solve(pn0, pt0, 0.0, un, ut, 0.0, tg[k, 0], tg[k, 1], 0.0, C.wn[k], C.wt[k],
+                                    friction_of(mu, k), relax)
             P[k, 1] = pt
             dpt = pt - pt0
         else:
@@ -93,12 +94,15 @@ def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
         dmax = max(dmax, ch)
         px = dpn * nx + dpt * tx
         py = dpn * ny + dpt * ty
-        imj = inv_m[j]
-        imi = inv_m[i]
-        v[j, 0] += px * imj
-        v[j, 1] += py * imj
-        v[i, 0] -= px * imi
-        v[i, 1] -= py * imi
+        # (per axis: a wall's imposed degrees of freedom have inverse mass 0; grains: inv_m[j] itself, core/bodies.py)
+        imj0 = axis_inv_mass(inv_m, j, 0)
+        imj1 = axis_inv_mass(inv_m, j, 1)
+        imi0 = axis_inv_mass(inv_m, i, 0)
+        imi1 = axis_inv_mass(inv_m, i, 1)
+        v[j, 0] += px * imj0
+        v[j, 1] += py * imj1
+        v[i, 0] -= px * imi0
+        v[i, 1] -= py * imi1
         if tangential:
             w[j, 2] -= C.rj[k] * dpt * inv_I[j]
             w[i, 2] -= C.ri[k] * dpt * inv_I[i]
@@ -157,7 +161,7 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
             p10 = P[k, 1]
             p20 = P[k, 2]
             pn, p1, p2 = local_solve(pn0, p10, p20, un, ut1, ut2, tg[k, 0], tg[k, 1], tg[k, 2], C.wn[k],
-                                     C.wt[k], mu, relax)
+                                     C.wt[k], friction_of(mu, k), relax)
             P[k, 1] = p1
             P[k, 2] = p2
             dp1 = p1 - p10
@@ -178,14 +182,18 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
         px = dpn * nx + dp1 * ax + dp2 * bx
         py = dpn * ny + dp1 * ay + dp2 * by
         pz = dpn * nz + dp1 * az + dp2 * bz
-        imj = inv_m[j]
-        imi = inv_m[i]
-        v[j, 0] += px * imj
-        v[j, 1] += py * imj
-        v[j, 2] += pz * imj
-        v[i, 0] -= px * imi
-        v[i, 1] -= py * imi
-        v[i, 2] -= pz * imi
+        imj0 = axis_inv_mass(inv_m, j, 0)
+        imj1 = axis_inv_mass(inv_m, j, 1)
+        imj2 = axis_inv_mass(inv_m, j, 2)
+        imi0 = axis_inv_mass(inv_m, i, 0)
+        imi1 = axis_inv_mass(inv_m, i, 1)
+        imi2 = axis_inv_mass(inv_m, i, 2)
+        v[j, 0] += px * imj0
+        v[j, 1] += py * imj1
+        v[j, 2] += pz * imj2
+        v[i, 0] -= px * imi0
+        v[i, 1] -= py * imi1
+        v[i, 2] -= pz * imi2
         if tangential:
             # n x dP = dp1 t2 - dp2 t1
             cx = dp1 * bx - dp2 * ax

@@ -60,6 +60,12 @@ def save_state(st: SimState, path: str | os.PathLike, case_toml: str = "", extra
             g = f.create_group(name)
             for k, v in en.as_dict().items():
                 g.attrs[k] = v
+        if st.walls is not None:   # cases with [walls] (cdsim/walls.py)
+            g = f.create_group("walls")
+            g.attrs["mass"] = st.walls.mass
+            g.attrs["n_mobile"] = st.walls.n_mobile
+            for k in ("pos", "vel", "disp", "P", "glued_wall"):
+                g.create_dataset(k, data=getattr(st.walls, k))
         f.create_dataset("case_toml", data=case_toml)
         f.flush()
     fd = os.open(tmp, os.O_RDONLY)
@@ -122,6 +128,13 @@ def load_state(path: str | os.PathLike) -> tuple[SimState, dict]:
             ens = {}
             for name in ("energy_run", "energy_stage"):
                 ens[name] = Energy(**{k: float(v) for k, v in f[name].attrs.items()})
+            walls = None
+            if "walls" in f:
+                from cdsim.walls import WallState
+
+                g = f["walls"]
+                walls = WallState(**{k: np.array(g[k]) for k in ("pos", "vel", "disp", "P", "glued_wall")},
+                                  mass=float(g.attrs["mass"]), n_mobile=int(g.attrs["n_mobile"]))
             attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
             attrs["case_toml"] = f["case_toml"][()].decode() if isinstance(f["case_toml"][()], bytes) \
                 else str(f["case_toml"][()])
@@ -132,5 +145,6 @@ def load_state(path: str | os.PathLike) -> tuple[SimState, dict]:
     for k in ("step", "stage", "stage_step", "n_remaps", "n_rebuilds", "eq_hold"):
         scal[k] = int(scal[k])
     kw["w"] = angular_array(kw["w"], kw["radius"].shape[0])
-    st = SimState(dim=dim, pairs=pl, energy_run=ens["energy_run"], energy_stage=ens["energy_stage"], **kw, **scal)
+    st = SimState(dim=dim, pairs=pl, energy_run=ens["energy_run"], energy_stage=ens["energy_stage"], walls=walls,
+                  **kw, **scal)
     return st, attrs

@@ -1,0 +1,344 @@
+"""Walls bounding the last axis (cdsim/walls.py, cdsim/core/walls.py): one grain on a flat wall against the
+rigid-body laws (restitution, the stick/slip threshold on an incline, rolling at 2/3 v0 and 5/7 v0), the force
+balance of a layer under gravity and under an imposed wall stress, resume, and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from helpers import case_dict
+
+from cdsim.config import CaseError, case_from_dict
+from cdsim.control import CellControl
+from cdsim.initial import state_from_arrays
+from cdsim.run import run_case
+from cdsim.step import Stepper
+from cdsim.walls import WallControl, WallState
+
+G = 9.81
+
+
+def wall_case(dim, stage_walls=None, gravity=None, mu=0.5, e_n=0.0, dt=1e-3, mu_wall=None, **sections):
+    """A case with walls bounding the last axis, one mono grain of radius 0.5, every periodic component fixed."""
+    if dim == 2:
+        control = {"xx": {"strain_rate": 0.0}}
+        h = [[10.0, 0.0], [0.0, 10.0]]
+    else:
+        control = {c: {"strain_rate": 0.0} for c in ("xx", "yy", "xy")}
+        h = (10.0 * np.eye(3)).tolist()
+    stage = {"until": {"steps": 1}, "control": control}
+    if stage_walls is not None:
+        stage["walls"] = stage_walls
+    d = case_dict(simulation={"dimension": dim, "dt": dt, "seed": 1, **({"gravity": gravity} if gravity else {})},
+                  particles={"count": 2, "density": 1.0, "radius": {"distribution": "mono", "value": 0.5}},
+                  contact={"friction": mu, "restitution_normal": e_n}, cell={"h": h},
+                  walls={} if mu_wall is None else {"friction": mu_wall}, stages=[stage], **sections)
+    return case_from_dict(d)
+
+
+def one_grain(case, y, v=None, w=None, gap=5.0, box=10.0):
+    """A state with one grain (radius 0.5, density 1) at height y above the bottom wall of a layer of the given
+    gap, centred in a box of height box along the bounded axis; walls at rest, infinitely heavy."""
+    dim = case.dim
+    h = np.diag([10.0] * (dim - 1) + [box])
+    lo = 0.5 * (box - gap)
+    x = np.full(dim, 3.0)
+    x[-1] = lo + y
+    st = state_from_arrays(x[None, :], [0.5], h, 1.0,
+                           velocities=None if v is None else np.array(v, float)[None, :],
+                           angular_velocities=None if w is None else np.array(w, float)[None, :])
+    st.walls = WallState(pos=np.array([lo, lo + gap]), vel=np.zeros((2, dim)), disp=np.zeros((2, dim)),
+                         P=np.zeros((1, 2, dim)), mass=1.0)
+    return st
+
+
+def stepper(case, st):
+    stp = Stepper(case, st)
+    stp.set_stage(CellControl.from_stage(case.stages[0], case.dim, 1.0, 1e12), case.simulation.dt,
+                  WallControl.from_stage(case.stages[0], case.dim))
+    return stp
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("e_n", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("wall", [0, 1])
+def test_restitution_on_a_flat_wall(dim, e_n, wall):
+    """A grain touching a fixed wall and moving into it at v0 leaves at -e_n v0 (Newton's law on the formal
+    velocities, seed eqs. 4-5), in one step, exactly; no spin without a tangential velocity."""
+    case = wall_case(dim, e_n=e_n, mu=0.5)
+    v0 = np.zeros(dim)
+    v0[-1] = -2.0 if wall == 0 else 2.0
+    st = one_grain(case, 0.5 if wall == 0 else 4.5, v=v0)
+    stepper(case, st).step(st)
+    np.testing.assert_allclose(st.v[0], -e_n * v0, rtol=1e-13, atol=1e-15)
+    assert np.all(st.w == 0.0)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_rolling_on_a_wall(dim):
+    """A grain sliding on the bottom wall under gravity (v0 along a tangent, no spin) ends rolling at
+    v0 / (1 + m r^2 / I): 2/3 v0 for a disk, 5/7 v0 for a sphere, exactly, and keeps rolling at that speed."""
+    g = [0.0] * (dim - 1) + [-G]
+    case = wall_case(dim, gravity=g, mu=0.3, dt=1e-3)
+    direction = np.zeros(dim)
+    direction[0] = 0.6
+    if dim == 3:
+        direction[1] = 0.8
+    v0 = 1.5
+    st = one_grain(case, 0.5, v=v0 * direction)
+    stp = stepper(case, st)
+    # sliding lasts v0 (1 - f) / (mu g) with f = 2/3 or 5/7
+    f = 2.0 / 3.0 if dim == 2 else 5.0 / 7.0
+    steps = int(np.ceil(v0 * (1 - f) / (0.3 * G) / 1e-3)) + 20
+    for _ in range(steps):
+        stp.step(st)
+    np.testing.assert_allclose(st.v[0, :-1], f * v0 * direction[:-1], rtol=1e-10)
+    assert abs(st.v[0, -1]) < 1e-12
+    # rolling without slip: the contact point is at rest, v_t = omega x r n
+    r = 0.5
+    if dim == 2:
+        assert st.w[0, 2] * r == pytest.approx(-st.v[0, 0], rel=1e-10)   # disk rolling along +x spins clockwise
+    else:
+        contact_v = st.v[0] + np.cross(st.w[0], np.array([0.0, 0.0, -r]))
+        np.testing.assert_allclose(contact_v, 0.0, atol=1e-10)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("mu_factor", [0.9, 1.1])
+def test_stick_slip_threshold_on_an_incline(dim, mu_factor):
+    """A grain at rest on the bottom wall with gravity tilted by theta: it rolls without slipping with the
+    acceleration g sin(theta) / (1 + I/(m r^2)) when mu >= mu_c = tan(theta) / (1 + m r^2 / I) (disk: tan/3,
+    sphere: 2/7 tan); below mu_c it slides with a = g (sin - mu cos). The tangential direction is arbitrary
+    in 3D. Checked after 50 steps from rest, exactly."""
+    theta = 0.4
+    if dim == 2:
+        t_dir = np.array([1.0, 0.0])
+        k = 0.5
+    else:
+        t_dir = np.array([0.28, -0.96, 0.0])
+        k = 0.4
+    n_dir = np.zeros(dim)
+    n_dir[-1] = -1.0
+    g = G * (np.sin(theta) * t_dir + np.cos(theta) * n_dir)
+    mu_c = np.tan(theta) / (1.0 + 1.0 / k)
+    mu = mu_factor * mu_c
+    case = wall_case(dim, gravity=g.tolist(), mu=mu, dt=1e-3)
+    st = one_grain(case, 0.5)
+    stp = stepper(case, st)
+    steps = 50
+    for _ in range(steps):
+        stp.step(st)
+    t = steps * 1e-3
+    if mu_factor > 1:
+        a = G * np.sin(theta) / (1.0 + k)
+    else:
+        a = G * (np.sin(theta) - mu * np.cos(theta))
+    np.testing.assert_allclose(st.v[0], a * t * t_dir, rtol=1e-10, atol=1e-13)
+
+
+@pytest.mark.parametrize("mu_wall", [0.0, 0.2])
+def test_wall_friction_is_its_own(mu_wall):
+    """walls.friction applies to grain-wall contacts (grain friction 0.9 here): a disk sliding on the wall
+    decelerates at mu_wall g until it rolls; frictionless walls leave it sliding at v0 with no spin."""
+    case = wall_case(2, gravity=[0.0, -G], mu=0.9, mu_wall=mu_wall, dt=1e-3)
+    st = one_grain(case, 0.5, v=[1.0, 0.0])
+    stp = stepper(case, st)
+    for _ in range(10):
+        stp.step(st)
+    assert st.v[0, 0] == pytest.approx(1.0 - mu_wall * G * 10e-3, rel=1e-10)
+    if mu_wall == 0.0:
+        assert st.w[0, 2] == 0.0
+
+
+def _layer_case(tmp_path, stages, gravity=None, count=60, h=((0.012, 0.0), (0.0, 0.03)), **extra):
+    d = {
+        "simulation": {"dimension": 2, "dt": 2e-4, "seed": 3, **({"gravity": gravity} if gravity else {})},
+        "particles": {"count": count, "density": 2600.0,
+                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
+        "contact": {"friction": 0.4},
+        "cell": {"h": [list(r) for r in h]},
+        "walls": {},
+        "solver": {"tolerance": 1e-6, "max_iterations": 5000},
+        "output": {"log_every": 50, "checkpoint_every": 0},
+        "stages": stages,
+        **extra,
+    }
+    return case_from_dict(d)
+
+
+def test_weight_on_the_bottom_wall(tmp_path):
+    """A layer settled under gravity: the bottom wall carries the weight per unit length, sum m g / L_x, to the
+    solver's tolerance; the top wall (above the grains) nothing; energy: the work of gravity equals the kinetic
+    energy plus the dissipation."""
+    case = _layer_case(tmp_path, [{"until": {"steps": 2500}, "control": {"xx": {"strain_rate": 0.0}}}],
+                       gravity=[0.0, -G])
+    res = run_case(case, tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    log = pd.read_csv(tmp_path / "run" / "log.csv")
+    last = log.iloc[-1]
+    import h5py
+
+    with h5py.File(tmp_path / "run" / "checkpoint.h5") as f:
+        m = float(f["particles/mass"][:].sum())
+    weight = m * G / 0.012
+    assert last.wall_bottom_normal_stress == pytest.approx(weight, rel=1e-4)
+    assert last.wall_top_normal_stress == 0.0
+    assert last.kinetic_energy < 1e-9 * last.work_gravity
+    balance = last.work_gravity - last.dissipation_friction - last.dissipation_inelastic - last.kinetic_energy
+    assert abs(balance) < 1e-6 * last.work_gravity
+
+
+def test_imposed_wall_stress_is_the_layer_stress(tmp_path):
+    """The top wall under an imposed normal stress sigma compresses a gas between two walls (bottom fixed) with
+    h_xx held: at equilibrium both walls carry sigma and the grains' mean stress sigma_yy over the layer
+    (contacts with the walls included) equals it within 1 %."""
+    sigma = 1.0e4
+    stages = [{"until": {"equilibrium": True, "max_steps": 20000},
+               "control": {"xx": {"strain_rate": 0.0}},
+               "walls": {"top": {"normal": {"stress": sigma}}}}]
+    case = _layer_case(tmp_path, stages, solver={"tolerance": 1e-4, "max_iterations": 5000})
+    res = run_case(case, tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    last = pd.read_csv(tmp_path / "run" / "log.csv").iloc[-1]
+    assert last.wall_top_normal_stress == pytest.approx(sigma, rel=1e-2)
+    assert last.wall_bottom_normal_stress == pytest.approx(sigma, rel=1e-2)
+    assert last.stress_yy == pytest.approx(sigma, rel=1e-2)
+    assert last.wall_gap < 0.03
+
+
+def test_checkpoint_round_trip_with_walls_is_bitwise(tmp_path):
+    """A layer with a stress-controlled, sliding top wall under gravity: 150 steps, a checkpoint written and
+    read back (walls: positions, velocities, displacements, warm starts), 150 more steps, equal bit for bit
+    to 300 uninterrupted steps."""
+    from cdsim.initial import initial_state
+    from cdsim.io.checkpoint import load_state, save_state
+
+    stages = [{"until": {"steps": 300}, "control": {"xx": {"strain_rate": 0.0}},
+               "walls": {"top": {"normal": {"stress": 2.0e3}, "x": {"velocity": 0.01}}}}]
+    case = _layer_case(tmp_path, stages, gravity=[0.0, -G])
+
+    def run(st, steps):
+        stp = Stepper(case, st)
+        stp.set_stage(CellControl.from_stage(case.stages[0], 2, st.cell_mass, 1e12), case.simulation.dt,
+                      WallControl.from_stage(case.stages[0], 2))
+        for _ in range(steps):
+            stp.step(st)
+        return st
+
+    a = run(initial_state(case), 300)
+    b = run(initial_state(case), 150)
+    save_state(b, tmp_path / "c.h5")
+    b, _ = load_state(tmp_path / "c.h5")
+    b = run(b, 150)
+    assert a.walls.pos[1] < 0.03 + a.walls.pos[0]   # the top wall moved in
+    for k in ("s", "v", "w"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    for k in ("pos", "vel", "disp", "P"):
+        np.testing.assert_array_equal(getattr(a.walls, k), getattr(b.walls, k))
+
+
+@pytest.mark.parametrize("edit,key", [
+    (lambda d: d["stages"][0]["control"].update(yy={"strain_rate": 0.0}), "stages.0.control.yy"),
+    (lambda d: d["stages"][0]["control"].update(xy={"strain_rate": 0.1}), "stages.0.control.xy"),
+    (lambda d: d["stages"][0].update(walls={"top": {"normal": {"velocity": 0.1, "stress": 1.0}}}),
+     "stages.0.walls.top.normal"),
+    (lambda d: d["stages"][0].update(walls={"top": {"y": {"velocity": 0.1}}}), "stages.0.walls.top.y"),
+    (lambda d: d["simulation"].update(gravity=[0.0, -9.81, 0.0]), "simulation.gravity"),
+    (lambda d: (d.pop("walls"), d["stages"][0]["control"].update(yy={"strain_rate": 0.0},
+                                                                  xy={"strain_rate": 0.0})), "simulation.gravity"),
+    (lambda d: d["cell"].update(h=[[0.012, 0.001], [0.0, 0.03]]), "cell.h"),
+    (lambda d: d["solver"].update(method="apgd", criterion="residual"), "solver.method"),
+])
+def test_bad_wall_input_names_the_key(tmp_path, edit, key):
+    d = {
+        "simulation": {"dimension": 2, "dt": 2e-4, "seed": 3, "gravity": [0.0, -9.81]},
+        "particles": {"count": 60, "density": 2600.0, "radius": {"distribution": "mono", "value": 1e-3}},
+        "cell": {"h": [[0.012, 0.0], [0.0, 0.03]]},
+        "walls": {},
+        "solver": {},
+        "stages": [{"until": {"steps": 10}, "control": {"xx": {"strain_rate": 0.0}}}],
+    }
+    edit(d)
+    with pytest.raises(CaseError) as e:
+        case_from_dict(d)
+    assert any(p == key or p.startswith(key) for p, _ in e.value.problems), e.value.problems
+
+
+def test_gap_under_two_diameters_is_refused(tmp_path):
+    """exit 2 through the CLI, naming the key, no traceback."""
+    import subprocess
+    import sys
+
+    import tomli_w
+
+    d = {
+        "simulation": {"dimension": 2, "dt": 2e-4, "seed": 3},
+        "particles": {"count": 10, "density": 2600.0, "radius": {"distribution": "mono", "value": 1e-3}},
+        "cell": {"h": [[0.05, 0.0], [0.0, 0.0039]]},
+        "walls": {},
+        "stages": [{"until": {"steps": 10}, "control": {"xx": {"strain_rate": 0.0}}}],
+    }
+    p = tmp_path / "case.toml"
+    p.write_text(tomli_w.dumps(d))
+    r = subprocess.run([sys.executable, "-m", "cdsim", "run", str(p), "-o", str(tmp_path / "out")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    assert "cell.h" in r.stderr and "two largest diameters" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_rough_walls_carry_their_grains_and_the_stress(tmp_path, dim):
+    """Rough walls (a layer of glued grains from the case's size distribution): a gas compressed by the top
+    wall under sigma, then sheared by sliding it. The glued grains move exactly with their wall; no mobile
+    grain crosses a wall; at the end of the compression (at rest) both walls carry sigma and the mean stress
+    of the layer (mobile and glued grains, glue included: Stepper._glue_moment) equals it within 1 %."""
+    sigma = 1.0e4
+    if dim == 2:
+        h = [[0.016, 0.0], [0.0, 0.03]]
+        control = {"xx": {"strain_rate": 0.0}}
+        count = 70
+    else:
+        h = [[0.009, 0.0, 0.0], [0.0, 0.009, 0.0], [0.0, 0.0, 0.016]]
+        control = {c: {"strain_rate": 0.0} for c in ("xx", "yy", "xy")}
+        count = 90
+    stages = [{"name": "compress", "until": {"steps": 1500}, "control": control,
+               "walls": {"top": {"normal": {"stress": sigma}}}},
+              {"name": "slide", "until": {"steps": 300}, "control": control,
+               "walls": {"top": {"normal": {"stress": sigma}, "x": {"velocity": 0.05}}}}]
+    d = {
+        "simulation": {"dimension": dim, "dt": 2e-4, "seed": 5},
+        "particles": {"count": count, "density": 2600.0,
+                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
+        "contact": {"friction": 0.5},
+        "cell": {"h": h},
+        "walls": {"kind": "rough"},
+        "solver": {"criterion": "flow", "tolerance": 0.01, "overlap_tolerance": 3e-3, "max_iterations": 3000},
+        "output": {"log_every": 10, "checkpoint_every": 0},
+        "stages": stages,
+    }
+    case = case_from_dict(d)
+    from cdsim.initial import initial_state
+
+    st0 = initial_state(case)
+    nm = st0.walls.n_mobile
+    assert st0.n > nm and set(np.unique(st0.walls.glued_wall)) == {0, 1}
+    res = run_case(case, tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    log = pd.read_csv(tmp_path / "run" / "log.csv")
+    rest = log[log.stage == "compress"].iloc[-1]
+    for col in ("wall_top_normal_stress", "wall_bottom_normal_stress", f"stress_{'yz'[dim - 2] * 2}"):
+        assert rest[col] == pytest.approx(sigma, rel=1e-2), col
+    from cdsim.io.checkpoint import load_state
+
+    st, _ = load_state(tmp_path / "run" / "checkpoint.h5")
+    a = dim - 1
+    x0 = st0.s @ st0.h.T
+    x1 = st.s @ st.h.T + st.image @ st.h.T - st0.image @ st0.h.T
+    for w in (0, 1):
+        g = nm + np.nonzero(st.walls.glued_wall == w)[0]
+        np.testing.assert_allclose(x1[g] - x0[g], np.broadcast_to(st.walls.disp[w], (g.size, dim)), atol=1e-12)
+    y = (st.s[:nm, a] * st.h[a, a])
+    assert np.all(y > st.walls.pos[0]) and np.all(y < st.walls.pos[1])
+    assert st.walls.disp[1, 0] == pytest.approx(0.05 * 300 * 2e-4, rel=1e-12)
