@@ -1279,8 +1279,10 @@ def write_pareto(out: Path, info: dict) -> None:
 
 CASES = ("analytic", "jam_frictionless", "jam_frictional", "force_tail", "shear_frictionless", "shear_frictional",
          "mu_of_I", "speed_vs_error", "analytic3d", "jam3d_frictionless", "shear3d_frictionless", "shear3d_frictional",
-         "jam3d_study", "shear3d_study")
+         "jam3d_study", "shear3d_study", "walls_column", "wall_effect", "walls_mu_of_I")
 OPT_IN = ("jam3d_study", "shear3d_study")  # explanations of a difference, run only when named with --only
+#: run at the full size, and at the quick size only when named (the plane shears take minutes)
+FULL_ONLY = ("walls_mu_of_I",)
 
 
 def main(quick: bool = False, out: str | Path = "runs/bench_accuracy", only: list[str] | None = None) -> list[Check]:
@@ -1292,7 +1294,7 @@ def main(quick: bool = False, out: str | Path = "runs/bench_accuracy", only: lis
     out = Path(out)
     work = out / "runs"
     work.mkdir(parents=True, exist_ok=True)
-    todo = set(only or [c for c in CASES if c not in OPT_IN])
+    todo = set(only or [c for c in CASES if c not in OPT_IN and not (quick and c in FULL_ONLY)])
     if "force_tail" in todo:
         todo.add("jam_frictional")
     t0 = time.perf_counter()
@@ -1361,6 +1363,25 @@ def main(quick: bool = False, out: str | Path = "runs/bench_accuracy", only: lis
         pts = [(size["n_jam3d"], extra["jam3d_frictionless"]["phis"][0], "jam3d_frictionless (judged row)", "D")] \
             if "jam3d_frictionless" in extra else []
         plot_jam3d_study(out, info, pts)
+    if todo & {"walls_column", "wall_effect", "walls_mu_of_I"}:
+        from cdsim import bench_walls
+
+        wsize = bench_walls.WALL_SIZES[size_name]
+        extra["wall_sizes"] = wsize
+        if "walls_column" in todo:
+            c, info = bench_walls.case_column(work, wsize)
+            checks += c
+            extra["walls_column"] = info
+        if "wall_effect" in todo:
+            c, info = bench_walls.case_wall_effect(work, wsize)
+            checks += c
+            extra["wall_effect"] = info
+            bench_walls.plot_wall_effect(out, info)
+        if "walls_mu_of_I" in todo:
+            c, info = bench_walls.case_walls_mu_of_inertial(work, wsize, extra.get("mu_of_I", {}).get("fit"))
+            checks += c
+            extra["walls_mu_of_I"] = info
+            bench_walls.plot_walls_mu_of_inertial(out, info, extra.get("mu_of_I"))
     extra["wall_s"] = time.perf_counter() - t0
     write_report(out, checks, extra, size_name)
     return checks

@@ -159,14 +159,32 @@ def plot(run_dir: Path = typer.Argument(..., metavar="RUN", help="run folder"),
          out: Path | None = typer.Option(None, "--out", help="folder for the figures (default RUN/plots)"),
          strain: str = typer.Option("auto", "--strain", metavar="auto|COLUMN",
                                     help="x axis 'against strain': auto (accumulated strain "
-                                    "sum |d strain|) or a log.csv column, e.g. strain_xy")):
+                                    "sum |d strain|) or a log.csv column, e.g. strain_xy"),
+         profiles: bool = typer.Option(False, "--profiles",
+                                       help="runs with walls: profiles across the gap (packing fraction, "
+                                       "velocity, stress ratio, inertial number) from the last stage's snapshots"),
+         window: str | None = typer.Option(None, "--window", metavar="G0:G1",
+                                           help="with --profiles: the wall shear strain window (default: the "
+                                           "second half of the last stage)")):
     """PNG figures of stress, p, q/p, the stress ratio mu* of shear stages, packing fraction, coordination and
-    iterations against strain and time."""
+    iterations against strain and time; with --profiles, the profiles across the gap of a run with walls."""
     from cdsim.post.plots import plot_run
     from cdsim.post.runfolder import NotARunError
 
+    win = None
+    if window is not None:
+        try:
+            g0, g1 = (float(x) for x in window.split(":"))
+            win = (g0, g1)
+        except ValueError:
+            _fail_input([("--window", f"{window!r}: give two numbers G0:G1, e.g. 2:10")])
     try:
         m = plot_run(run_dir, out, strain)
+        if profiles:
+            from cdsim.post.profiles import write_profiles
+
+            pr = write_profiles(run_dir, out, win)
+            m["files"] += pr["files"]
     except (NotARunError, FileNotFoundError, KeyError, ValueError, ImportError) as e:
         _fail_input([("", str(e).strip("'\""))])
     typer.echo(f"{m['rows']} log rows, {len(m['stages'])} stage(s): wrote {len(m['files'])} files to "

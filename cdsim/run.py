@@ -276,11 +276,40 @@ class Run:
             nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
             t1 = pairs.tangent[sel]
             tangential = (P[:, 1:2] * t1 + P[:, 2:3] * np.cross(nrm, t1)) / dt
+        pid_i, pid_j = st.ids[pi], st.ids[pj]
+        fn = P[:, 0] / dt
+        walls = None
+        if st.walls is not None:
+            ws = st.walls
+            nm = ws.n_mobile
+            flag = np.full(st.n, -1, np.int64)
+            flag[nm:] = ws.glued_wall
+            walls = {"position": ws.pos.copy(), "wall": flag}
+            if self.case.output.snapshot_contacts:
+                # flat-wall contacts (wall warm starts > 0): a line from the grain centre to its foot on the plane
+                gi, gw = np.nonzero(ws.P[:, :, 0] > 0.0)
+                ax = self.dim - 1
+                wa = pos[gi]
+                wb = wa.copy()
+                wb[:, ax] = ws.pos[gw]
+                Pw = ws.P[gi, gw]
+                sign = np.where(gw == 0, -1.0, 1.0)
+                if self.dim == 2:
+                    wt = Pw[:, 1] / dt   # along t = z x n (the wall frame of cdsim/core/walls.py)
+                else:
+                    wt = np.zeros((gi.size, 3))
+                    wt[:, 0] = Pw[:, 1] / dt
+                    wt[:, 1] = sign * Pw[:, 2] / dt
+                a, b = np.concatenate([a, wa]), np.concatenate([b, wb])
+                fn = np.concatenate([fn, Pw[:, 0] / dt])
+                tangential = np.concatenate([tangential, wt])
+                pid_i = np.concatenate([pid_i, st.ids[gi]])
+                pid_j = np.concatenate([pid_j, -1 - gw.astype(np.int64)])
         self.snaps.write(step=st.step, time=st.time, stage=stage_index, positions=pos, radius=st.radius,
                          velocity=st.v, angular_velocity=st.w, ids=st.ids,
                          contact_a=a, contact_b=b,
-                         normal_force=P[:, 0] / dt, tangential_force=tangential,
-                         particle_i=st.ids[pi], particle_j=st.ids[pj], h=h, mass=st.mass, hdot=st.hdot)
+                         normal_force=fn, tangential_force=tangential,
+                         particle_i=pid_i, particle_j=pid_j, h=h, mass=st.mass, hdot=st.hdot, walls=walls)
 
     def _sim_cpu(self) -> float:
         """CPU seconds of this process since the stepping started (all threads), plus those of earlier

@@ -17,6 +17,10 @@ TEMPLATES = {
     "triaxial-3d": ("triaxial_3d.toml", "3D: true triaxial test, sigma_xx = sigma_yy held, zz shortened by 20 %"),
     "simple-shear-3d": ("simple_shear_3d.toml", "3D: compression, then simple shear in xy at constant sigma_yy"),
     "jamming-3d": ("jamming_3d.toml", "3D: frictionless jamming of a gas compressed by stress control"),
+    "walls-lateral-stress": ("walls_lateral_stress.toml", "walls in y, lateral stress through h_xx (seed §5), "
+                                                          "then the top wall slides"),
+    "plane-shear": ("plane_shear.toml", "plane shear between rough walls at constant normal stress (I ~ 1e-2)"),
+    "plane-shear-3d": ("plane_shear_3d.toml", "3D: plane shear of spheres between rough walls (normal to z)"),
 }
 
 

@@ -41,6 +41,12 @@ Layout of the snapshot files in a run folder (a user-facing contract; ``FORMAT_V
   the cell edges (4 in 2D, 12 in 3D); ``h`` (d, d) the cell matrix whose COLUMNS are the basis
   vectors a_1..a_d; ``hdot`` (d, d) its velocity (when given; cdsim runs always do): the affine
   velocity of a point r is hdot h^-1 r.
+- ``/walls`` (cases with ``[walls]`` only): ``position`` (2,) the bottom and top planes along the bounded axis (y in
+  2D, z in 3D); ``points`` and ``connectivity``: each plane drawn over one cell period, a line (2 points) in 2D,
+  a quadrilateral (4 points) in 3D. ``/particles/wall`` (N,) int64: -1 for a mobile grain, 0 or 1 for a grain
+  glued to the bottom or top wall (rough walls). Contacts with a flat wall are contact lines from the grain
+  centre to its foot on the plane, with ``particle_j`` = -1 (bottom) or -2 (top); contacts with a glued grain
+  are ordinary grain-grain lines.
 - All floats are float64, all integers int64.
 
 ``snapshots.h5`` (the master)
@@ -133,6 +139,7 @@ class _Frame:
     n_edges: int
     has_mass: bool = False
     has_hdot: bool = False
+    n_wall_points: int = 0      # cases with [walls]: points of /walls (0: no walls in the frame)
 
 
 class _FrameTable:
@@ -141,7 +148,7 @@ class _FrameTable:
 
     _COLUMNS = (("step", np.int64), ("time", np.float64), ("stage", np.int64), ("n_particles", np.int64),
                 ("n_contacts", np.int64), ("n_corners", np.int64), ("n_edges", np.int64),
-                ("has_mass", np.bool_), ("has_hdot", np.bool_))
+                ("has_mass", np.bool_), ("has_hdot", np.bool_), ("n_wall_points", np.int64))
 
     def __init__(self, frames: Iterable[_Frame] = ()):
         self._n = 0
@@ -409,6 +416,7 @@ def _frame_xml(frame: _Frame, dim: int) -> str:
         ),
         _attribute("id", "Scalar", "Node", (n,), True, f"{f}:/particles/id", i5),
         _attribute("mass", "Scalar", "Node", (n,), False, f"{f}:/particles/mass", i5) if frame.has_mass else "",
+        _attribute("wall", "Scalar", "Node", (n,), True, f"{f}:/particles/wall", i5) if frame.n_wall_points else "",
         f"{i4}</Grid>\n",
         # contacts
         f'{i4}<Grid Name="contacts" GridType="Uniform">\n',
@@ -427,9 +435,49 @@ def _frame_xml(frame: _Frame, dim: int) -> str:
         _attribute("h", "Matrix", "Grid", (dim, dim), False, f"{f}:/cell/h", i5),
         _attribute("hdot", "Matrix", "Grid", (dim, dim), False, f"{f}:/cell/hdot", i5) if frame.has_hdot else "",
         f"{i4}</Grid>\n",
+        _walls_xml(f, frame.n_wall_points, dim, t, i4) if frame.n_wall_points else "",
         f"{i3}</Grid>\n",
     ]
     return "".join(parts)
+
+
+def _walls_xml(f: str, npts: int, dim: int, t: str, indent: str) -> str:
+    """The walls grid: two lines (2D) or two quadrilaterals (3D) over one cell period."""
+    i5 = indent + "  "
+    per = npts // 2
+    kind = "Polyline" if dim == 2 else "Quadrilateral"
+    return "".join([
+        f'{indent}<Grid Name="walls" GridType="Uniform">\n',
+        f'{i5}<Time Value="{t}"/>\n',
+        f'{i5}<Topology TopologyType="{kind}" NumberOfElements="2" NodesPerElement="{per}">\n',
+        _data_item((2, per), True, f"{f}:/walls/connectivity", i5 + "  "),
+        f"{i5}</Topology>\n",
+        f'{i5}<Geometry GeometryType="XYZ">\n',
+        _data_item((npts, 3), False, f"{f}:/walls/points", i5 + "  "),
+        f"{i5}</Geometry>\n",
+        f"{indent}</Grid>\n",
+    ])
+
+
+def wall_geometry(h: np.ndarray, position) -> tuple[np.ndarray, np.ndarray]:
+    """(points (2 2^(d-1), d), connectivity (2, 2^(d-1))) of the two wall planes over one period of the cell's
+    periodic axes (2D: x from 0 to a_1; 3D: the parallelogram 0, a_1, a_1 + a_2, a_2), at the bounded axis's
+    positions ``position`` (2,)."""
+    d = h.shape[0]
+    a = d - 1
+    if d == 2:
+        base = np.array([[0.0, 0.0], [h[0, 0], 0.0]])
+    else:
+        a1, a2 = h[:, 0].copy(), h[:, 1].copy()
+        base = np.array([np.zeros(3), a1, a1 + a2, a2])
+        base[:, a] = 0.0
+    pts = []
+    for w in range(2):
+        p = base.copy()
+        p[:, a] = position[w]
+        pts.append(p)
+    per = base.shape[0]
+    return np.concatenate(pts), np.arange(2 * per, dtype=np.int64).reshape(2, per)
 
 
 # --------------------------------------------------------------------------- writer
@@ -502,6 +550,7 @@ class SnapshotWriter:
         h,
         mass=None,
         hdot=None,
+        walls=None,
     ) -> None:
         """Append one frame and rewrite both indexes atomically.
 
@@ -513,7 +562,9 @@ class SnapshotWriter:
         ``normal_force`` (nc,); ``tangential_force`` (nc,) in 2D (component along t = (-n_y, n_x)) or
         (nc, 3) in 3D (the tangential force vector in world coordinates); ``particle_i``, ``particle_j``
         (nc,) int ids; ``h`` (d, d) cell matrix, columns = basis vectors; optional ``mass`` (N,) and
-        ``hdot`` (d, d) cell velocity (written when given). ``step`` must increase from frame to frame.
+        ``hdot`` (d, d) cell velocity (written when given); ``walls`` (cases with walls): a dict with
+        ``position`` (2,) the planes along the bounded axis and ``wall`` (N,) int (-1 mobile, 0 / 1 glued to
+        the bottom / top wall). ``step`` must increase from frame to frame.
         In 3D the frame also gets the contacts' unit normals, computed from the segments.
         """
         if self._closed:
@@ -598,10 +649,19 @@ class SnapshotWriter:
             g["h"] = hm
             if hd is not None:
                 g["hdot"] = hd
+            n_wall_points = 0
+            if walls is not None:
+                f["particles"]["wall"] = _as_array("walls['wall']", walls["wall"], (n,), integer=True)
+                wpts, wcon = wall_geometry(hm, np.asarray(walls["position"], float))
+                g = f.create_group("walls")
+                g["position"] = np.asarray(walls["position"], float)
+                g["points"] = _pad3(wpts)
+                g["connectivity"] = wcon
+                n_wall_points = wpts.shape[0]
         _commit(tmp, final)
 
         frame = _Frame(index, step, time, stage, n, nc, corners.shape[0], edges.shape[0], ms is not None,
-                       hd is not None)
+                       hd is not None, n_wall_points)
         self._frames.append(frame)
         try:
             self._write_indexes()
@@ -665,6 +725,7 @@ class SnapshotWriter:
                             f["cell/connectivity"].shape[0],
                             "mass" in f["particles"],
                             "hdot" in f["cell"],
+                            f["walls/points"].shape[0] if "walls" in f else 0,
                         )
                     )
             except (OSError, KeyError) as e:
@@ -831,4 +892,7 @@ def read_frame(path: str | Path, dim: int) -> dict:
             out["hdot"] = f["cell/hdot"][()]
         if "normal" in c:
             out["normal"] = c["normal"][()]
+        if "walls" in f:   # cases with [walls]
+            out["wall_position"] = f["walls/position"][()]
+            out["wall"] = p["wall"][()]
     return out

@@ -1,0 +1,235 @@
+"""The wall cases of ``cdsim bench accuracy`` (docs/walls.md; cdsim/walls.py):
+
+  walls_column     a 2D column of disks settled under gravity on a flat frictional wall (periodic along x):
+                   the bottom wall's normal stress times the period equals the weight, exactly (to the
+                   solver's tolerance); the horizontal/vertical stress ratio K = sigma_xx / sigma_yy of the
+                   column is reported (no reference: it depends on the deposition history)
+  wall_effect      a dense 2D layer between two flat frictional walls compressed by the top wall to p0: the
+                   packing fraction against the distance from a wall (slabs of <d>/8, averaged over both walls
+                   and several seeds), its first peak, and the distance over which the layering decays
+                   (an exponential envelope fitted to |phi - phi_core|), in <d>
+  walls_mu_of_I    plane shear between rough walls at constant normal stress p0 against the periodic simple
+                   shear of the same grains (the mu_of_I case: bidisperse disks, mu = 0.4): the stress ratio
+                   and the inertial number of the slabs of the core (more than CORE_D diameters from either
+                   wall) against the periodic mu*(I) fit, at three wall speeds (I ~ 1e-3, 1e-2, 1e-1)
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from cdsim.bench_accuracy import BIDISPERSE, P0, RHO, Check, _judge, _run
+
+G = 9.81
+#: the core of the plane-shear layer: slabs further than this from either wall (in mean diameters)
+CORE_D = 5.0
+
+WALL_SIZES = {
+    "quick": dict(n_column=120, n_effect=300, effect_seeds=(1,), n_ps=300, ps_I=(1e-2, 1e-1), ps_strain=2.0),
+    "full": dict(n_column=600, n_effect=1500, effect_seeds=(1, 2, 3), n_ps=1200, ps_I=(1e-3, 1e-2, 1e-1),
+                 ps_strain=6.0),
+}
+
+
+def _walls_case(n, h, stages, seed, friction=0.5, kind="flat", gravity=None, dt=2e-4, snapshot_every=0,
+                radius=None, tol=1e-2, log_every=20):
+    sim = {"dimension": 2, "seed": seed, "dt": dt}
+    if gravity is not None:
+        sim["gravity"] = gravity
+    return {
+        "simulation": sim,
+        "particles": {"count": n, "density": RHO, "radius": radius or {"distribution": "uniform", "min": 0.8e-3,
+                                                                         "max": 1.2e-3}},
+        "contact": {"friction": friction},
+        "cell": {"h": h},
+        "walls": {"kind": kind},
+        "solver": {"criterion": "flow", "tolerance": tol, "overlap_tolerance": 3e-3, "max_iterations": 5000},
+        "output": {"log_every": log_every, "snapshot_every": snapshot_every, "checkpoint_every": 0},
+        "stages": stages,
+    }
+
+
+def case_column(work: Path, size: dict, seed: int = 401) -> tuple[list[Check], dict]:
+    """Deposition under gravity, then the weight on the bottom wall."""
+    n = size["n_column"]
+    width = 0.02
+    height = 2.2 * n * math.pi * 1.03e-6 / (0.5 * width)   # a gas at ~0.45 of the layer
+    stage = {"name": "settle", "until": {"equilibrium": True, "max_time": 3.0},
+             "control": {"xx": {"strain_rate": 0.0}}}
+    d = _walls_case(n, [[width, 0.0], [0.0, height]], [stage], seed, gravity=[0.0, -G], tol=1e-3)
+    res, log = _run(d, work / "walls_column")
+    last = log.iloc[-1]
+    import h5py
+
+    with h5py.File(work / "walls_column" / "checkpoint.h5") as f:
+        m = float(f["particles/mass"][:].sum())
+    weight = m * G / width
+    rel = float(last.wall_bottom_normal_stress / weight - 1.0)
+    K = float(last.stress_xx / last.stress_yy)
+    checks = [
+        Check("walls_column", "bottom wall stress / (weight per unit length)", 1.0 + rel, 0.0, "1 (exact)",
+              1.0 - 1e-3, 1.0 + 1e-3, "exact", "static equilibrium", bool(abs(rel) < 1e-3 and res.exit_code == 0),
+              f"N = {n}, mu = 0.5 (walls too), flow rule 1e-3, {int(last.step)} steps"),
+        Check("walls_column", "K = sigma_xx / sigma_yy of the column", K, 0.0, "reported", -math.inf, math.inf,
+              "-", "(deposition history)", None, "the mean over the column (layer stress)"),
+    ]
+    return checks, {"weight": weight, "wall_stress": float(last.wall_bottom_normal_stress), "K": K,
+                    "steps": int(last.step), "exit_code": res.exit_code}
+
+
+def layering_decay(z: np.ndarray, phi: np.ndarray, core_from: float = 4.0) -> tuple[float, float, list]:
+    """(decay length, noise floor, window amplitudes) of the layering: the amplitude A_k = max - min of phi over
+    each window [k, k + 1) <d> from the wall, the floor A_noise the median A_k of the core (z > core_from), and
+    A_k - A_noise = A_0 exp(-z_k / xi) fitted (least squares on the log) over the windows from the wall on
+    while A_k > 1.5 A_noise. inf when fewer than two windows stand out of the floor."""
+    k = np.floor(z).astype(int)
+    amps = np.array([np.ptp(phi[k == w]) if np.any(k == w) else np.nan for w in range(k.max() + 1)])
+    zc = np.arange(len(amps)) + 0.5
+    floor = float(np.nanmedian(amps[zc > core_from])) if np.any(zc > core_from) else 0.0
+    use = []
+    for w, a in enumerate(amps):
+        if not a > 1.5 * floor:
+            break
+        use.append(w)
+    if len(use) < 2:
+        return math.inf, floor, amps.tolist()
+    slope = np.polyfit(zc[use], np.log(amps[use] - floor), 1)[0]
+    return (float(-1.0 / slope) if slope < 0 else math.inf), floor, amps.tolist()
+
+
+def case_wall_effect(work: Path, size: dict) -> tuple[list[Check], dict]:
+    from cdsim.post.profiles import frame_profiles
+    from cdsim.post.runfolder import RunFolder
+
+    n = size["n_effect"]
+    width = 0.04
+    height = n * math.pi * 1.03e-6 / (0.55 * width)
+    stage = {"name": "compress", "until": {"equilibrium": True, "max_time": 3.0},
+             "control": {"xx": {"strain_rate": 0.0}}, "walls": {"top": {"normal": {"stress": P0}}}}
+    profs = []
+    dmean = 2.0e-3
+    for seed in size["effect_seeds"]:
+        d = _walls_case(n, [[width, 0.0], [0.0, height]], [stage], 500 + seed, snapshot_every=100000, tol=1e-2)
+        out = work / f"wall_effect_{seed}"
+        res, log = _run(d, out)
+        fr = RunFolder(out).frame(-1)
+        gap = float(fr["wall_position"][1] - fr["wall_position"][0])
+        half = 0.5 * gap
+        edges = np.arange(0.0, half + 1e-12, dmean / 8.0)
+        # the bottom half from the bottom wall, the top half mirrored from the top wall
+        bottom = frame_profiles(fr, edges, RHO)["phi"]
+        mirrored = dict(fr)
+        mirrored["position"] = fr["position"].copy()
+        mirrored["position"][:, 1] = fr["wall_position"][0] + fr["wall_position"][1] - fr["position"][:, 1]
+        top = frame_profiles(mirrored, edges, RHO)["phi"]
+        profs += [bottom, top]
+    phi = np.mean(profs, axis=0)
+    z = (0.5 * (edges[1:] + edges[:-1])) / dmean
+    core = phi[z > 4.0].mean() if np.any(z > 4.0) else float("nan")
+    k1 = int(np.argmax(phi[z < 1.0]))
+    xi, floor, amps = layering_decay(z, phi)
+    checks = [
+        Check("wall_effect", "first peak of phi(z): position / <d>", float(z[k1]), 0.0, "reported (~ r/<d> = 0.5)",
+              -math.inf, math.inf, "-", "layering at a flat wall", None, f"N = {n}, peak phi {phi[k1]:.3f}"),
+        Check("wall_effect", "decay length of the layering / <d>", xi, 0.0, "reported (a few <d>)", -math.inf,
+              math.inf, "-", "layering at a flat wall", None,
+              f"core phi (z > 4 <d>) {core:.4f}; window amplitudes {np.round(amps[:6], 3).tolist()}, floor "
+              f"{floor:.3f} ({len(profs)} wall profiles)"),
+    ]
+    return checks, {"z_over_d": z.tolist(), "phi": phi.tolist(), "core_phi": float(core), "decay_d": xi,
+                    "first_peak_d": float(z[k1]), "window_amplitudes": amps, "noise_floor": floor}
+
+
+def plot_wall_effect(out: Path, info: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    ax.plot(info["z_over_d"], info["phi"], lw=1.2)
+    ax.axhline(info["core_phi"], color="k", lw=0.8, ls="--", label=f"core {info['core_phi']:.3f}")
+    ax.set_xlabel("distance from the wall / <d>")
+    ax.set_ylabel("packing fraction (slabs of <d>/8)")
+    ax.set_title(f"wall effect: layering decays over {info['decay_d']:.2g} <d>")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "wall_effect.png", dpi=110)
+    plt.close(fig)
+
+
+def case_walls_mu_of_inertial(work: Path, size: dict, periodic_fit: dict | None) -> tuple[list[Check], dict]:
+    """Plane shear between rough walls at p0, bidisperse disks with mu = 0.4 (the grains of the periodic
+    mu_of_I case); top wall speeds V = I_target * gap / (<d> sqrt(rho / p0))."""
+    from cdsim.post.profiles import gap_profiles
+
+    n = size["n_ps"]
+    width = 0.04
+    height = n * math.pi * (0.5 * (1e-3 ** 2 + 1.4e-3 ** 2)) / (0.5 * width)
+    dmean = 2.4e-3
+    rows = []
+    slabs = []
+    for k, I in enumerate(size["ps_I"]):
+        gap_est = height * 0.5 / 0.82
+        rate = I / (dmean * math.sqrt(RHO / P0))
+        V = rate * gap_est
+        t_shear = size["ps_strain"] / rate
+        ctl = {"xx": {"strain_rate": 0.0}}
+        stages = [{"name": "compress", "until": {"equilibrium": True, "max_time": 2.0}, "control": ctl,
+                   "walls": {"top": {"normal": {"stress": P0}}}},
+                  {"name": "shear", "until": {"time": t_shear}, "control": ctl,
+                   "walls": {"top": {"normal": {"stress": P0}, "x": {"velocity": V}}}}]
+        snap = max(1, int(t_shear / 2e-4 / 40))
+        d = _walls_case(n, [[width, 0.0], [0.0, height]], stages, 601, friction=0.4, kind="rough",
+                        radius=BIDISPERSE, snapshot_every=snap, tol=1e-2, log_every=50)
+        out = work / f"walls_muI_{k}"
+        res, log = _run(d, out)
+        prof = gap_profiles(out, window=(0.5 * size["ps_strain"], size["ps_strain"]), bins_per_d=1)
+        z = prof["z_over_d"]
+        core = (z > CORE_D) & (z < prof["gap"] / prof["d_mean"] - CORE_D)
+        mu_core = float(np.nanmean(prof["mu"][core])) if np.any(core) else float("nan")
+        I_core = float(np.nanmean(prof["inertial_number"][core])) if np.any(core) else float("nan")
+        rows.append({"I_target": I, "V": V, "mu_core": mu_core, "I_core": I_core, "exit_code": res.exit_code,
+                     "frames": len(prof["frames"]), "gap_d": prof["gap"] / prof["d_mean"]})
+        slabs.append({"I": prof["inertial_number"][core].tolist(), "mu": prof["mu"][core].tolist()})
+    checks = []
+    for r in rows:
+        ref = None
+        if periodic_fit is not None and math.isfinite(r["I_core"]):
+            ref = periodic_fit["mu_min"] + periodic_fit["b"] * r["I_core"]
+        low, high = (ref - 0.03, ref + 0.03) if ref is not None else (-math.inf, math.inf)
+        checks.append(Check("walls_mu_of_I", f"core mu at I = {r['I_core']:.3g} (wall speed for {r['I_target']:g})",
+                            r["mu_core"], 0.0,
+                            f"periodic fit {ref:.3f}" if ref is not None else "periodic fit (run mu_of_I)",
+                            low, high, "M", "periodic simple shear of the same grains (mu_of_I)",
+                            _judge(r["mu_core"], 0.0, low, high) if ref is not None else None,
+                            f"N = {n}, rough walls, core > {CORE_D:g} <d> from the walls, {r['frames']} frames"))
+    return checks, {"rows": rows, "slabs": slabs}
+
+
+def plot_walls_mu_of_inertial(out: Path, info: dict, periodic: dict | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for r, s in zip(info["rows"], info["slabs"], strict=True):
+        ax.scatter(s["I"], s["mu"], s=8, alpha=0.5,
+                   label=f"plane shear, core slabs (wall speed for I={r['I_target']:g})")
+    if periodic is not None:
+        pts = periodic["points"]
+        ax.errorbar([p["I"] for p in pts], [p["mu_star"] for p in pts], yerr=[2 * p["mu_star_err"] for p in pts],
+                    fmt="ks", label="periodic simple shear (mu_of_I)")
+        x = np.logspace(-3.2, -0.8, 50)
+        ax.plot(x, periodic["fit"]["mu_min"] + periodic["fit"]["b"] * x, "k--", lw=0.8, label="periodic fit")
+    ax.set_xscale("log")
+    ax.set_xlabel("inertial number I")
+    ax.set_ylabel("stress ratio mu")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "walls_mu_of_I.png", dpi=110)
+    plt.close(fig)
