@@ -97,8 +97,8 @@ class Energy:
     # it gives the grains: an input of the balance), or the split-impulse position correction's (outside the
     # balance: it moves positions, no velocity; core/correction.py)
     work_correction: float = 0.0
-    # work of the walls' contact impulses on the grains (-sum_w impulse on wall w . its end velocity: the part of
-    # -sum P.u that the walls put in, not dissipation) and of gravity (the kinetic energy of its velocity kicks)
+    # work of the walls' contact impulses on the grains (-sum_w impulse on wall w . its end velocity) and of
+    # gravity along the motion (dt sum m g . v(t+dt)): inputs of the energy balance
     work_walls: float = 0.0
     work_gravity: float = 0.0
 

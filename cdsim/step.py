@@ -351,8 +351,7 @@ class Stepper:
             n_pos_walls = int(np.count_nonzero(on_wall & (C.P[:n_act, 0] > 0.0)))
             if self.glued:
                 self._glue_moment(st, C, n_grain_contacts, on_wall[:n_grain_contacts], Mc)
-            # the walls' contact work on the grains: -sum P.u of a wall contact holds -P.V_wall (module doc of
-            # cdsim/core/walls.py), energy put in by the wall, not dissipated
+            # the walls' contact work on the grains: minus the grains' impulse on the walls times their velocity
             work_walls = -float(np.sum(self.wall_imp * ws.vel))
             traction = -self.wall_imp / (dt * wall_area(h))
         mean_pn = sum_pn / n_pos if n_pos else 0.0
@@ -367,7 +366,9 @@ class Stepper:
                                st.inertia[:nm])
         # the velocity pull-back's work (pull_work = sum P_n c_pull >= 0) is energy the correction gives the
         # grains, booked as work_correction and not as negative dissipation (-sum P.u holds -P_n c_pull)
-        d_total = -sum_pu + jump + pull_work - work_walls
+        # (a wall contact's -P.u holds -P.V_wall, and the grains' velocity jump the same term back: -sum P.u + jump
+        # is the dissipation with walls too; work_walls is the walls' work on the grains, booked beside it)
+        d_total = -sum_pu + jump + pull_work
         # gravity's work along the motion, dt sum m g . v(t+dt) (positions advance with the end velocities: the
         # exact loss of potential energy), not the kinetic energy of its kick: a packing at rest under gravity
         # takes the kick back through its contacts every step and neither works nor dissipates; the difference
@@ -435,6 +436,11 @@ class Stepper:
         sigma = M_int / V
         K1 = np.zeros((d, d))
         ke_t1, ke_r1, _, _ = B.kinetic(st.v[:nm], st.w[:nm], st.mass[:nm], st.inertia[:nm], K1)
+        if self.walls_on:
+            # with walls the centre of mass moves (nothing is removed): the kinetic energy of the report is the
+            # whole, so that a layer dragged along by a wall is not at rest and the energy balance closes
+            mv = st.mass[:nm] @ st.v[:nm]
+            ke_t1 += 0.5 * float(mv @ mv) / float(st.mass[:nm].sum())
         return StepReport(
             iterations=int(iters), converged=bool(conv), criterion=float(crit), residual=residual,
             residual_max=residual_max, n_active=int(n_act), n_contacts=int(n_pos), n_sliding=int(n_slide),

@@ -14,7 +14,9 @@ OpenDataFile picks, Xdmf3ReaderS in 5.11) or the .xdmf file itself. The picture:
   from a grain centre to its neighbour's periodic image, so chains stick out of the cell by at most a
   grain, never cross it; a legend in the lower left corner says which tube radius means which force
   (``force_legend``: N/m in 2D, the force per unit thickness of the disks; N in 3D);
-- the cell: its edges (block 2) as thick black lines.
+- the cell: its edges (block 2) as thick black lines;
+- walls (runs with ``[walls]``, block 3): the two planes, translucent grey quadrilaterals in 3D, thick grey
+  lines in 2D (the grains glued to a rough wall are ordinary grains of block 0, moving with it).
 
 3D runs (detected from the cell block: 8 corners instead of 4) are drawn in perspective from an oblique
 camera (``--azimuth``, ``--elevation``, z up): the grains as shaded spheres of their true radius (same
@@ -278,6 +280,23 @@ def main(argv):
         seg = pts[1::2] - pts[0::2] if len(pts) >= 2 else np.zeros((0, 3))
         max_len = float(np.linalg.norm(seg, axis=1).max()) if len(seg) else 0.0
 
+    # --- walls (runs with [walls]: block 3): the planes, translucent grey (3D) or thick grey lines (2D)
+    walls = leaf(simple, reader, 3)
+    walls.UpdatePipeline(t)
+    n_wall_cells = walls.GetDataInformation().GetNumberOfCells()
+    if n_wall_cells:
+        wl = simple.Transform(Input=walls)
+        wl.Transform = "Transform"
+        wl.Transform.Translate = [0.0, 0.0, 0.0 if three_d else 2.0 * r_max]
+        wd = simple.Show(wl, view)
+        wd.ColorArrayName = ["POINTS", ""]
+        wd.AmbientColor = wd.DiffuseColor = [0.45, 0.45, 0.5]
+        if three_d:
+            wd.Opacity = 0.45
+        else:
+            wd.LineWidth = 6.0
+            wd.RenderLinesAsTubes = 1
+
     # --- cell edges, lifted above the disks so that they are never hidden
     lift = simple.Transform(Input=cell)
     lift.Transform = "Transform"
@@ -341,7 +360,7 @@ def main(argv):
     report = {
         "file": out, "reader": reader.GetXMLName(), "snapshot": k, "time": t, "snapshots": n,
         "dimension": 3 if three_d else 2, "cell_edges": cell.GetDataInformation().GetNumberOfCells(),
-        "particles": n_particles, "contacts_in_block": n_block, "contacts_shown": n_shown,
+        "particles": n_particles, "contacts_in_block": n_block, "contacts_shown": n_shown, "walls": n_wall_cells,
         "max_contact_length": max_len, "r_max": r_max, "r_mean": r_mean,
         "glyph_bounds": list(gb),
         "expected_glyph_bounds": expected,

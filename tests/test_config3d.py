@@ -201,7 +201,7 @@ SCENES_3D = sorted(k for k in TEMPLATES if k.endswith("-3d"))
 
 
 def test_3d_scenes_are_offered():
-    assert SCENES_3D == ["iso-compression-3d", "jamming-3d", "simple-shear-3d", "triaxial-3d"]
+    assert SCENES_3D == ["iso-compression-3d", "jamming-3d", "plane-shear-3d", "simple-shear-3d", "triaxial-3d"]
 
 
 @pytest.mark.parametrize("scene", SCENES_3D)

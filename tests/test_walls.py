@@ -448,3 +448,37 @@ def test_walls_are_never_crossed_in_a_long_shear(tmp_path):
     d_mean = 2.0e-3
     assert sh.max_overlap.max() <= 1.25 * allowance * d_mean
     assert log.max_overlap.max() <= 3.0 * allowance * d_mean
+
+
+def test_energy_balance_with_moving_walls(tmp_path):
+    """A layer under gravity between rough walls, the top one stress-controlled, then sliding: over each stage
+    the change of the grains' kinetic energy equals the walls' contact work plus gravity's work plus the
+    pull-back's, less friction and inelastic dissipation, within 2e-3 of the turnover."""
+    ctl = {"xx": {"strain_rate": 0.0}}
+    stages = [{"name": "compress", "until": {"steps": 500}, "control": ctl,
+               "walls": {"top": {"normal": {"stress": 5.0e3}}}},
+              {"name": "shear", "until": {"steps": 500}, "control": ctl,
+               "walls": {"top": {"normal": {"stress": 5.0e3}, "x": {"velocity": 0.2}}}}]
+    d = {
+        "simulation": {"dimension": 2, "dt": 2e-4, "seed": 6, "gravity": [0.0, -9.81]},
+        "particles": {"count": 100, "density": 2600.0,
+                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
+        "contact": {"friction": 0.5, "restitution_normal": 0.3},
+        "cell": {"h": [[0.02, 0.0], [0.0, 0.035]]},
+        "walls": {"kind": "rough"},
+        "solver": {"criterion": "flow", "tolerance": 1e-2, "overlap_tolerance": 3e-3},
+        "output": {"log_every": 10, "checkpoint_every": 0},
+        "stages": stages,
+    }
+    res = run_case(case_from_dict(d), tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    log = pd.read_csv(tmp_path / "run" / "log.csv")
+    ke0 = 0.0
+    for _, g in log.groupby("stage_index", sort=True):
+        end = g.iloc[-1]
+        work = end.work_walls + end.work_gravity + end.work_correction + end.work_stress + end.work_strain
+        diss = end.dissipation_friction + end.dissipation_inelastic + end.dissipation_cell
+        dke = end.kinetic_energy - ke0
+        assert abs(end.work_walls) > 0
+        assert abs(work - diss - dke) <= 2e-3 * (abs(work) + diss), (work, diss, dke)
+        ke0 = end.kinetic_energy
