@@ -28,7 +28,7 @@ G = 9.81
 CORE_D = 5.0
 
 WALL_SIZES = {
-    "quick": dict(n_column=120, n_effect=300, effect_seeds=(1,), n_ps=300, ps_I=(1e-2, 1e-1), ps_strain=2.0),
+    "quick": dict(n_column=120, n_effect=300, effect_seeds=(1,), n_ps=300, ps_I=(1e-3, 1e-2, 1e-1), ps_strain=2.0),
     "full": dict(n_column=600, n_effect=1500, effect_seeds=(1, 2, 3), n_ps=1200, ps_I=(1e-3, 1e-2, 1e-1),
                  ps_strain=6.0),
 }

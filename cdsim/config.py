@@ -372,7 +372,7 @@ class WallMotion(_Model):
 
     normal: WallDof = WallVelocity(velocity=0.0)
     x: WallDof = WallVelocity(velocity=0.0)
-    y: WallDof = WallVelocity(velocity=0.0)
+    y: WallDof | None = Field(None, description="3D only (held at velocity 0 when not given)")
 
 
 class StageWalls(_Model):
@@ -558,7 +558,7 @@ def _check_stage_walls(st: Stage, where: str, dim: int, walls: bool) -> list[tup
     probs = []
     for name in WALL_NAMES:
         m = getattr(st.walls, name)
-        if dim == 2 and "y" in m.model_fields_set:
+        if dim == 2 and m.y is not None:
             probs.append((f"{where}.walls.{name}.y", "in 2D the walls bound y: their tangential axis is x "
                                                      "(use normal and x)"))
     return probs

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdsim.config import AXIS, WALL_NAMES, WALL_TANGENTS, Case, Stage, WallMotion, WallStress
+from cdsim.config import AXIS, WALL_NAMES, WALL_TANGENTS, Case, Stage, WallMotion, WallStress, WallVelocity
 
 #: room between each wall and the box boundary along the bounded axis, as a fraction of the gap (and at least
 #: BOX_ROOM_DIAMETERS largest diameters): walls under stress control move inside it
@@ -87,7 +87,7 @@ class WallControl:
             motion = getattr(walls, name) if walls is not None else WallMotion()
             for key in ("normal",) + WALL_TANGENTS[dim]:
                 a = dim - 1 if key == "normal" else AXIS[key]
-                dof = getattr(motion, key)
+                dof = getattr(motion, key) or WallVelocity(velocity=0.0)
                 if isinstance(dof, WallStress):
                     stress[w, a] = True
                     value[w, a] = dof.stress

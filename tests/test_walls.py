@@ -482,3 +482,39 @@ def test_energy_balance_with_moving_walls(tmp_path):
         assert abs(end.work_walls) > 0
         assert abs(work - diss - dke) <= 2e-3 * (abs(work) + diss), (work, diss, dke)
         ke0 = end.kinetic_energy
+
+
+def test_interrupted_wall_run_resumes_bitwise(tmp_path):
+    """A rough-wall layer under gravity with a stress-controlled, sliding top wall, interrupted (SIGINT) between
+    checkpoints and resumed with `cdsim resume`: the log, every snapshot (walls included) and the final
+    checkpoint equal the uninterrupted run's bit for bit."""
+    import os
+    import signal
+
+    from test_faults import assert_same_run, patched_stepper
+
+    from cdsim.run import resume_run
+
+    ctl = {"xx": {"strain_rate": 0.0}}
+    stages = [{"name": "compress", "until": {"steps": 300}, "control": ctl,
+               "walls": {"top": {"normal": {"stress": 5.0e3}}}},
+              {"name": "shear", "until": {"steps": 300}, "control": ctl,
+               "walls": {"top": {"normal": {"stress": 5.0e3}, "x": {"velocity": 0.2}}}}]
+    d = {
+        "simulation": {"dimension": 2, "dt": 2e-4, "seed": 8, "gravity": [0.0, -9.81]},
+        "particles": {"count": 80, "density": 2600.0,
+                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
+        "contact": {"friction": 0.5},
+        "cell": {"h": [[0.02, 0.0], [0.0, 0.03]]},
+        "walls": {"kind": "rough"},
+        "solver": {"criterion": "flow", "tolerance": 1e-2, "overlap_tolerance": 3e-3},
+        "output": {"log_every": 10, "snapshot_every": 100, "checkpoint_every": 150},
+        "stages": stages,
+    }
+    ref = tmp_path / "ref"
+    assert run_case(case_from_dict(d), ref).exit_code == 0
+    out = tmp_path / "r"
+    with patched_stepper(lambda st, rep: os.kill(os.getpid(), signal.SIGINT), at_step=407):
+        assert run_case(case_from_dict(d), out).exit_code == 130
+    assert resume_run(out).exit_code == 0
+    assert_same_run(out, ref)
