@@ -191,13 +191,18 @@ def test_weight_on_the_bottom_wall(tmp_path):
 
 def test_imposed_wall_stress_is_the_layer_stress(tmp_path):
     """The top wall under an imposed normal stress sigma compresses a gas between two walls (bottom fixed) with
-    h_xx held: at equilibrium both walls carry sigma and the grains' mean stress sigma_yy over the layer
-    (contacts with the walls included) equals it within 1 %."""
+    h_xx held: at equilibrium both walls carry sigma, the grains' mean stress sigma_yy over the layer
+    (contacts with the walls included) equals it within 1 %, and so does sigma_yy of the core (the slabs
+    more than 2 <d> from either wall, from the final snapshot's contact lines: cdsim/post/profiles.py)."""
+    from cdsim.post.profiles import frame_profiles
+    from cdsim.post.runfolder import RunFolder
+
     sigma = 1.0e4
     stages = [{"until": {"equilibrium": True, "max_steps": 20000},
                "control": {"xx": {"strain_rate": 0.0}},
                "walls": {"top": {"normal": {"stress": sigma}}}}]
-    case = _layer_case(tmp_path, stages, solver={"tolerance": 1e-4, "max_iterations": 5000})
+    case = _layer_case(tmp_path, stages, solver={"tolerance": 1e-4, "max_iterations": 5000},
+                       output={"log_every": 50, "checkpoint_every": 0, "snapshot_every": 100000})
     res = run_case(case, tmp_path / "run")
     assert res.exit_code == 0, res.message
     last = pd.read_csv(tmp_path / "run" / "log.csv").iloc[-1]
@@ -205,6 +210,11 @@ def test_imposed_wall_stress_is_the_layer_stress(tmp_path):
     assert last.wall_bottom_normal_stress == pytest.approx(sigma, rel=1e-2)
     assert last.stress_yy == pytest.approx(sigma, rel=1e-2)
     assert last.wall_gap < 0.03
+    fr = RunFolder(tmp_path / "run").frame(-1)
+    gap = float(fr["wall_position"][1] - fr["wall_position"][0])
+    d_mean = 2.0e-3
+    core = frame_profiles(fr, np.array([2 * d_mean, gap - 2 * d_mean]), 2600.0)
+    assert core["sigma"][0, 1, 1] == pytest.approx(sigma, rel=1e-2)
 
 
 def test_checkpoint_round_trip_with_walls_is_bitwise(tmp_path):
