@@ -1378,7 +1378,8 @@ def main(quick: bool = False, out: str | Path = "runs/bench_accuracy", only: lis
             extra["wall_effect"] = info
             bench_walls.plot_wall_effect(out, info)
         if "walls_mu_of_I" in todo:
-            c, info = bench_walls.case_walls_mu_of_inertial(work, wsize, extra.get("mu_of_I", {}).get("fit"))
+            c, info = bench_walls.case_walls_mu_of_inertial(work, wsize, extra.get("mu_of_I", {}).get("points"),
+                                                            judge=size["judge_statistics"])
             checks += c
             extra["walls_mu_of_I"] = info
             bench_walls.plot_walls_mu_of_inertial(out, info, extra.get("mu_of_I"))

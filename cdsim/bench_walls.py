@@ -10,8 +10,9 @@
                    (an exponential envelope fitted to |phi - phi_core|), in <d>
   walls_mu_of_I    plane shear between rough walls at constant normal stress p0 against the periodic simple
                    shear of the same grains (the mu_of_I case: bidisperse disks, mu = 0.4): the stress ratio
-                   and the inertial number of the slabs of the core (more than CORE_D diameters from either
-                   wall) against the periodic mu*(I) fit, at three wall speeds (I ~ 1e-3, 1e-2, 1e-1)
+                   of the core (more than CORE_D diameters from either wall; standard error over the frames) at
+                   its inertial number, against the periodic mu*(I) interpolated at that I, at three wall speeds
+                   (I ~ 1e-3, 1e-2, 1e-1); judged at the full size (2 combined standard errors)
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cdsim.bench_accuracy import BIDISPERSE, P0, RHO, Check, _judge, _run
+from cdsim.bench_accuracy import BIDISPERSE, P0, RHO, Check, _run
 
 G = 9.81
 #: the core of the plane-shear layer: slabs further than this from either wall (in mean diameters)
@@ -161,10 +162,12 @@ def plot_wall_effect(out: Path, info: dict) -> None:
     plt.close(fig)
 
 
-def case_walls_mu_of_inertial(work: Path, size: dict, periodic_fit: dict | None) -> tuple[list[Check], dict]:
+def case_walls_mu_of_inertial(work: Path, size: dict, periodic_points: list | None,
+                              judge: bool = False) -> tuple[list[Check], dict]:
     """Plane shear between rough walls at p0, bidisperse disks with mu = 0.4 (the grains of the periodic
     mu_of_I case); top wall speeds V = I_target * gap / (<d> sqrt(rho / p0))."""
-    from cdsim.post.profiles import gap_profiles
+    from cdsim.post.profiles import frame_profiles, gap_profiles
+    from cdsim.post.runfolder import RunFolder
 
     n = size["n_ps"]
     width = 0.04
@@ -187,26 +190,42 @@ def case_walls_mu_of_inertial(work: Path, size: dict, periodic_fit: dict | None)
                         radius=BIDISPERSE, snapshot_every=snap, tol=1e-2, log_every=50)
         out = work / f"walls_muI_{k}"
         res, log = _run(d, out)
-        prof = gap_profiles(out, window=(0.5 * size["ps_strain"], size["ps_strain"]), bins_per_d=1)
+        window = (0.5 * size["ps_strain"], size["ps_strain"])
+        prof = gap_profiles(out, window=window, bins_per_d=1)
         z = prof["z_over_d"]
         core = (z > CORE_D) & (z < prof["gap"] / prof["d_mean"] - CORE_D)
-        mu_core = float(np.nanmean(prof["mu"][core])) if np.any(core) else float("nan")
+        # the core's mu per frame (its shear over its normal stress), for a standard error over the frames
+        edges = np.array([CORE_D, prof["gap"] / prof["d_mean"] - CORE_D]) * prof["d_mean"]
+        rf = RunFolder(out)
+        per = []
+        for k in prof["frames"]:
+            sg = frame_profiles(rf.frame(k), edges, RHO)["sigma"][0]
+            per.append(-0.5 * (sg[0, 1] + sg[1, 0]) / sg[1, 1])
+        per = np.array(per)
+        mu_core = float(per.mean())
+        mu_err = float(per.std(ddof=1) / math.sqrt(per.size)) if per.size > 1 else math.inf
         I_core = float(np.nanmean(prof["inertial_number"][core])) if np.any(core) else float("nan")
-        rows.append({"I_target": I, "V": V, "mu_core": mu_core, "I_core": I_core, "exit_code": res.exit_code,
-                     "frames": len(prof["frames"]), "gap_d": prof["gap"] / prof["d_mean"]})
+        rows.append({"I_target": I, "V": V, "mu_core": mu_core, "mu_core_err": mu_err, "I_core": I_core,
+                     "exit_code": res.exit_code, "frames": len(prof["frames"]), "gap_d": prof["gap"] / prof["d_mean"]})
         slabs.append({"I": prof["inertial_number"][core].tolist(), "mu": prof["mu"][core].tolist()})
     checks = []
+    pts = sorted(periodic_points or [], key=lambda p: p["I"])
     for r in rows:
-        ref = None
-        if periodic_fit is not None and math.isfinite(r["I_core"]):
-            ref = periodic_fit["mu_min"] + periodic_fit["b"] * r["I_core"]
-        low, high = (ref - 0.03, ref + 0.03) if ref is not None else (-math.inf, math.inf)
+        ref = ref_err = None
+        if len(pts) >= 2 and math.isfinite(r["I_core"]):
+            # the periodic mu*(I) at the core's I: linear in log I between the measured points (and their errors)
+            lx = np.log([p["I"] for p in pts])
+            ref = float(np.interp(math.log(r["I_core"]), lx, [p["mu_star"] for p in pts]))
+            ref_err = float(np.interp(math.log(r["I_core"]), lx, [p["mu_star_err"] for p in pts]))
+        err = math.hypot(r["mu_core_err"], ref_err or 0.0)
+        low, high = (ref - 2 * err, ref + 2 * err) if ref is not None else (-math.inf, math.inf)
         checks.append(Check("walls_mu_of_I", f"core mu at I = {r['I_core']:.3g} (wall speed for {r['I_target']:g})",
-                            r["mu_core"], 0.0,
-                            f"periodic fit {ref:.3f}" if ref is not None else "periodic fit (run mu_of_I)",
-                            low, high, "M", "periodic simple shear of the same grains (mu_of_I)",
-                            _judge(r["mu_core"], 0.0, low, high) if ref is not None else None,
-                            f"N = {n}, rough walls, core > {CORE_D:g} <d> from the walls, {r['frames']} frames"))
+                            r["mu_core"], r["mu_core_err"],
+                            f"periodic {ref:.3f} +- {ref_err:.3f}" if ref is not None else "periodic (run mu_of_I)",
+                            low, high, "M", "periodic simple shear of the same grains (mu_of_I), at the same I",
+                            (bool(low <= r["mu_core"] <= high) if judge else None) if ref is not None else None,
+                            f"N = {n}, rough walls, core > {CORE_D:g} <d> from the walls, {r['frames']} frames; "
+                            "band: 2 combined standard errors"))
     return checks, {"rows": rows, "slabs": slabs}
 
 
@@ -218,8 +237,10 @@ def plot_walls_mu_of_inertial(out: Path, info: dict, periodic: dict | None) -> N
 
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for r, s in zip(info["rows"], info["slabs"], strict=True):
-        ax.scatter(s["I"], s["mu"], s=8, alpha=0.5,
-                   label=f"plane shear, core slabs (wall speed for I={r['I_target']:g})")
+        sc = ax.scatter(s["I"], s["mu"], s=8, alpha=0.35,
+                        label=f"plane shear, core slabs of <d> (wall speed for I={r['I_target']:g})")
+        ax.errorbar([r["I_core"]], [r["mu_core"]], yerr=[2 * r["mu_core_err"]], fmt="o", ms=8,
+                    color=sc.get_facecolor()[0], mec="k", label="plane shear, the core (2 s.e.)")
     if periodic is not None:
         pts = periodic["points"]
         ax.errorbar([p["I"] for p in pts], [p["mu_star"] for p in pts], yerr=[2 * p["mu_star_err"] for p in pts],

@@ -305,6 +305,34 @@ class Output(_Model):
         return self
 
 
+def one_of_two(first: tuple[str, type], second: tuple[str, type], both: str):
+    """The type of a table that takes exactly one of two keys (``{ stress = ... }`` or ``{ strain_rate = ... }``
+    of control.<kl>, ``{ velocity = ... }`` or ``{ stress = ... }`` of a wall's degree of freedom), with messages
+    that name the real problem (both keys, none, an unknown key) instead of pydantic's union trace."""
+    (ka, ca), (kb, cb) = first, second
+
+    def kind(val):
+        if isinstance(val, dict):
+            keys = set(val)
+            if {ka, kb} <= keys:
+                raise ValueError(both)
+            if not keys:
+                raise ValueError(f"is empty: give {ka} = ... or {kb} = ...")
+            bad = sorted(keys - {ka, kb})
+            if bad:
+                raise ValueError(f"unknown key(s) {', '.join(bad)}: use {ka} or {kb}")
+        elif not isinstance(val, (ca, cb)):
+            raise ValueError(f"must be a table: {{ {ka} = ... }} or {{ {kb} = ... }}")
+        return val
+
+    def tag(val):
+        if isinstance(val, dict):
+            return ka if ka in val else kb
+        return ka if isinstance(val, ca) else kb
+
+    return Annotated[Annotated[ca, Tag(ka)] | Annotated[cb, Tag(kb)], Discriminator(tag), BeforeValidator(kind)]
+
+
 # --------------------------------------------------------------------------- [walls]
 #: the axis that walls bound: the last one (y in 2D, z in 3D), the only axis whose real coordinate depends on its
 #: reduced coordinate alone in an upper-triangular h (y = h_yy s_y in 2D, z = h_zz s_z in 3D)
@@ -338,32 +366,8 @@ class WallStress(_Model):
                                             "tangential: shear stress it applies along +axis [Pa]")
 
 
-def _wall_dof_kind(val):
-    if isinstance(val, dict):
-        keys = set(val)
-        if {"stress", "velocity"} <= keys:
-            raise ValueError("gives both velocity and stress: one degree of freedom takes exactly one")
-        if not keys:
-            raise ValueError("is empty: give velocity = ... or stress = ...")
-        bad = sorted(keys - {"stress", "velocity"})
-        if bad:
-            raise ValueError(f"unknown key(s) {', '.join(bad)}: use velocity or stress")
-    elif not isinstance(val, (WallVelocity, WallStress)):
-        raise ValueError("must be a table: { velocity = ... } or { stress = ... }")
-    return val
-
-
-def _wall_dof_tag(val):
-    if isinstance(val, dict):
-        return "stress" if "stress" in val else "velocity"
-    return "stress" if isinstance(val, WallStress) else "velocity"
-
-
-WallDof = Annotated[
-    Annotated[WallVelocity, Tag("velocity")] | Annotated[WallStress, Tag("stress")],
-    Discriminator(_wall_dof_tag),
-    BeforeValidator(_wall_dof_kind),
-]
+WallDof = one_of_two(("velocity", WallVelocity), ("stress", WallStress),
+                     "gives both velocity and stress: one degree of freedom takes exactly one")
 
 
 class WallMotion(_Model):
@@ -389,35 +393,8 @@ class StrainRateControl(_Model):
     strain_rate: FiniteFloat = Field(description="hdot_kl / h_ll [1/s]")
 
 
-def _control_kind(val):
-    """Name the real problem (both kinds, none, unknown key) instead of pydantic's union trace."""
-    if isinstance(val, dict):
-        keys = set(val)
-        if {"stress", "strain_rate"} <= keys:
-            raise ValueError("gives both stress and strain_rate: exactly one is allowed")
-        if not keys:
-            raise ValueError("is empty: give stress = ... or strain_rate = ...")
-        bad = sorted(keys - {"stress", "strain_rate"})
-        if bad:
-            raise ValueError(f"unknown key(s) {', '.join(bad)}: use stress or strain_rate")
-    elif not isinstance(val, (StressControl, StrainRateControl)):
-        raise ValueError("must be a table: { stress = ... } or { strain_rate = ... }")
-    return val
-
-
-def _control_tag(val):
-    if isinstance(val, dict):
-        return "stress" if "stress" in val else "strain_rate"
-    return "stress" if isinstance(val, StressControl) else "strain_rate"
-
-
-ControlValue = Annotated[
-    Annotated[StressControl, Tag("stress")] | Annotated[StrainRateControl, Tag("strain_rate")],
-    Discriminator(_control_tag),
-    BeforeValidator(_control_kind),
-]
-
-
+ControlValue = one_of_two(("stress", StressControl), ("strain_rate", StrainRateControl),
+                          "gives both stress and strain_rate: exactly one is allowed")
 class Until(_Model):
     """until: the stage ends when any given condition holds (limits and targets alike)."""
 
@@ -530,7 +507,7 @@ class Case(_Model):
                                      f"missing: every component ({', '.join(comps)}) needs stress = ... or "
                                      "strain_rate = ... (no silent default)"))
             for comp, c in st.control.items():
-                if isinstance(c, StressControl) and comp[0] == comp[1] and c.stress < 0:
+                if isinstance(c, StressControl) and len(comp) == 2 and comp[0] == comp[1] and c.stress < 0:
                     problems.append((f"{where}.control.{comp}.stress",
                                      f"{c.stress} < 0: cohesionless rigid grains cannot carry a tensile "
                                      "normal stress (compression is positive)"))

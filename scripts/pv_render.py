@@ -284,28 +284,25 @@ def main(argv):
     walls = leaf(simple, reader, 3)
     walls.UpdatePipeline(t)
     n_wall_cells = walls.GetDataInformation().GetNumberOfCells()
+    def show_lifted(source, colour, width):
+        """source shown in one colour, lifted above the disks in 2D so that it is never hidden."""
+        lift = simple.Transform(Input=source)
+        lift.Transform = "Transform"
+        lift.Transform.Translate = [0.0, 0.0, 0.0 if three_d else 2.0 * r_max]
+        rep = simple.Show(lift, view)
+        rep.ColorArrayName = ["POINTS", ""]
+        rep.AmbientColor = rep.DiffuseColor = colour
+        rep.LineWidth = width
+        rep.RenderLinesAsTubes = 1
+        return rep
+
     if n_wall_cells:
-        wl = simple.Transform(Input=walls)
-        wl.Transform = "Transform"
-        wl.Transform.Translate = [0.0, 0.0, 0.0 if three_d else 2.0 * r_max]
-        wd = simple.Show(wl, view)
-        wd.ColorArrayName = ["POINTS", ""]
-        wd.AmbientColor = wd.DiffuseColor = [0.45, 0.45, 0.5]
+        wd = show_lifted(walls, [0.45, 0.45, 0.5], 6.0)
         if three_d:
             wd.Opacity = 0.45
-        else:
-            wd.LineWidth = 6.0
-            wd.RenderLinesAsTubes = 1
 
-    # --- cell edges, lifted above the disks so that they are never hidden
-    lift = simple.Transform(Input=cell)
-    lift.Transform = "Transform"
-    lift.Transform.Translate = [0.0, 0.0, 0.0 if three_d else 2.0 * r_max]
-    cd = simple.Show(lift, view)
-    cd.ColorArrayName = ["POINTS", ""]
-    cd.AmbientColor = cd.DiffuseColor = [0.0, 0.0, 0.0]
-    cd.LineWidth = 2.0 if three_d else 3.0
-    cd.RenderLinesAsTubes = 1
+    # --- cell edges
+    show_lifted(cell, [0.0, 0.0, 0.0], 2.0 if three_d else 3.0)
 
     title = simple.Text(Text=f"{os.path.basename(run_dir)}  snapshot {k}  t = {t:.5g} s  "
                              f"{n_particles} grains, {n_shown} contacts")

@@ -213,6 +213,13 @@ def test_3d_scene_is_linked_from_configs_and_validates(scene):
     assert r.exit_code == 0 and r.output.strip() == "ok", r.output
     c = load_case(link)
     assert c.dim == 3
+    if c.walls is not None:
+        # a case with walls controls the periodic components only (the walls replace zz, xz, yz), and its top
+        # wall compresses the gas by an imposed normal stress
+        for st in c.stages:
+            assert set(st.control) == {"xx", "yy", "xy"}
+        assert hasattr(c.stages[0].walls.top.normal, "stress")
+        return
     for st in c.stages:
         assert set(st.control) == {"xx", "yy", "zz", "xy", "xz", "yz"}
     first = c.stages[0].control  # every 3D scene starts from a gas compressed by stress control

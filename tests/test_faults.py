@@ -442,6 +442,23 @@ def test_random_mutations_through_the_cli(base_cases, tmp_path_factory, data):
 
 
 # =========================================================================== divergence guard
+def assert_interrupted_run_resumes_bitwise(d: dict, tmp_path: Path, at_step: int) -> None:
+    """The case dict d run uninterrupted, and run again with a SIGINT after step at_step (exit 130) then
+    resumed (cdsim resume): the two runs are the same bit for bit (assert_same_run)."""
+    import os
+    import signal
+
+    from cdsim.run import resume_run
+
+    ref = tmp_path / "ref"
+    assert run_case(case_from_dict(d), ref).exit_code == 0
+    out = tmp_path / "r"
+    with patched_stepper(lambda st, rep: os.kill(os.getpid(), signal.SIGINT), at_step=at_step):
+        assert run_case(case_from_dict(d), out).exit_code == 130
+    assert resume_run(out).exit_code == 0
+    assert_same_run(out, ref)
+
+
 @contextlib.contextmanager
 def patched_stepper(action, at_step: int):
     """Every Stepper that cdsim.run creates calls ``action(state, report)`` after step ``at_step``."""

@@ -84,22 +84,10 @@ def test_each_step_stops_on_its_bound(packed_state):
 def test_flow_rule_resume_is_bitwise(tmp_path):
     # the bound comes from the state alone (warm start, velocities, cell rate): an interrupted and resumed run
     # equals the uninterrupted one bit for bit
-    import os
-    import signal
-
-    from test_faults import assert_same_run, fault_case_dict, patched_stepper
-
-    from cdsim.config import case_from_dict
-    from cdsim.run import resume_run, run_case
+    from test_faults import assert_interrupted_run_resumes_bitwise, fault_case_dict
 
     d = fault_case_dict(solver={"tolerance": 1e-2, "criterion": "flow", "max_iterations": 200})
-    ref = tmp_path / "ref"
-    assert run_case(case_from_dict(d), ref).exit_code == 0
-    out = tmp_path / "r"
-    with patched_stepper(lambda st, rep: os.kill(os.getpid(), signal.SIGINT), at_step=517):
-        assert run_case(case_from_dict(d), out).exit_code == 130
-    assert resume_run(out).exit_code == 0
-    assert_same_run(out, ref)
+    assert_interrupted_run_resumes_bitwise(d, tmp_path, 517)
 
 
 def test_packing_at_rest_stays_at_rest(tmp_path):

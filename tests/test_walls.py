@@ -167,6 +167,25 @@ def _layer_case(tmp_path, stages, gravity=None, count=60, h=((0.012, 0.0), (0.0,
     return case_from_dict(d)
 
 
+def rough_layer(count, h, stages, seed, dim=2, tolerance=1e-2, gravity=None, contact=None, output=None, **solver):
+    """A layer of disks (spheres) with radii uniform in [0.8, 1.2] mm between rough walls, the flow rule at
+    `tolerance` and an overlap allowance of 3e-3 <d> (docs/walls.md, finding 2): the scene of the tests below."""
+    sim = {"dimension": dim, "dt": 2e-4, "seed": seed}
+    if gravity is not None:
+        sim["gravity"] = gravity
+    return {
+        "simulation": sim,
+        "particles": {"count": count, "density": 2600.0,
+                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
+        "contact": {"friction": 0.5, **(contact or {})},
+        "cell": {"h": h},
+        "walls": {"kind": "rough"},
+        "solver": {"criterion": "flow", "tolerance": tolerance, "overlap_tolerance": 3e-3, **solver},
+        "output": {"log_every": 10, "checkpoint_every": 0, **(output or {})},
+        "stages": stages,
+    }
+
+
 def test_weight_on_the_bottom_wall(tmp_path):
     """A layer settled under gravity: the bottom wall carries the weight per unit length, sum m g / L_x, to the
     solver's tolerance; the top wall (above the grains) nothing; energy: the work of gravity equals the kinetic
@@ -317,17 +336,7 @@ def test_rough_walls_carry_their_grains_and_the_stress(tmp_path, dim):
                "walls": {"top": {"normal": {"stress": sigma}}}},
               {"name": "slide", "until": {"steps": 300}, "control": control,
                "walls": {"top": {"normal": {"stress": sigma}, "x": {"velocity": 0.05}}}}]
-    d = {
-        "simulation": {"dimension": dim, "dt": 2e-4, "seed": 5},
-        "particles": {"count": count, "density": 2600.0,
-                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
-        "contact": {"friction": 0.5},
-        "cell": {"h": h},
-        "walls": {"kind": "rough"},
-        "solver": {"criterion": "flow", "tolerance": 0.01, "overlap_tolerance": 3e-3, "max_iterations": 3000},
-        "output": {"log_every": 10, "checkpoint_every": 0},
-        "stages": stages,
-    }
+    d = rough_layer(count, h, stages, 5, dim=dim, max_iterations=3000)
     case = case_from_dict(d)
     from cdsim.initial import initial_state
 
@@ -391,17 +400,7 @@ def test_snapshots_and_profiles_of_a_plane_shear(tmp_path):
                "walls": {"top": {"normal": {"stress": 1.0e4}}}},
               {"name": "shear", "until": {"steps": 400}, "control": ctl,
                "walls": {"top": {"normal": {"stress": 1.0e4}, "x": {"velocity": 0.3}}}}]
-    d = {
-        "simulation": {"dimension": 2, "dt": 2e-4, "seed": 2},
-        "particles": {"count": 120, "density": 2600.0,
-                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
-        "contact": {"friction": 0.5},
-        "cell": {"h": [[0.02, 0.0], [0.0, 0.04]]},
-        "walls": {"kind": "rough"},
-        "solver": {"criterion": "flow", "tolerance": 0.03, "overlap_tolerance": 3e-3},
-        "output": {"log_every": 10, "snapshot_every": 50, "checkpoint_every": 0},
-        "stages": stages,
-    }
+    d = rough_layer(120, [[0.02, 0.0], [0.0, 0.04]], stages, 2, tolerance=0.03, output={"snapshot_every": 50})
     res = run_case(case_from_dict(d), tmp_path / "run")
     assert res.exit_code == 0, res.message
     rf = RunFolder(tmp_path / "run")
@@ -438,17 +437,7 @@ def test_walls_are_never_crossed_in_a_long_shear(tmp_path):
                "walls": {"top": {"normal": {"stress": 1.0e4}}}},
               {"name": "shear", "until": {"time": 1.3}, "control": ctl,
                "walls": {"top": {"normal": {"stress": 1.0e4}, "x": {"velocity": 0.28}}}}]
-    d = {
-        "simulation": {"dimension": 2, "dt": 2e-4, "seed": 4},
-        "particles": {"count": 150, "density": 2600.0,
-                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
-        "contact": {"friction": 0.5},
-        "cell": {"h": [[0.02, 0.0], [0.0, 0.045]]},
-        "walls": {"kind": "rough"},
-        "solver": {"criterion": "flow", "tolerance": 1e-2, "overlap_tolerance": allowance},
-        "output": {"log_every": 1, "checkpoint_every": 0},
-        "stages": stages,
-    }
+    d = rough_layer(150, [[0.02, 0.0], [0.0, 0.045]], stages, 4, output={"log_every": 1})
     res = run_case(case_from_dict(d), tmp_path / "run")
     assert res.exit_code == 0, res.message
     log = pd.read_csv(tmp_path / "run" / "log.csv")
@@ -469,17 +458,8 @@ def test_energy_balance_with_moving_walls(tmp_path):
                "walls": {"top": {"normal": {"stress": 5.0e3}}}},
               {"name": "shear", "until": {"steps": 500}, "control": ctl,
                "walls": {"top": {"normal": {"stress": 5.0e3}, "x": {"velocity": 0.2}}}}]
-    d = {
-        "simulation": {"dimension": 2, "dt": 2e-4, "seed": 6, "gravity": [0.0, -9.81]},
-        "particles": {"count": 100, "density": 2600.0,
-                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
-        "contact": {"friction": 0.5, "restitution_normal": 0.3},
-        "cell": {"h": [[0.02, 0.0], [0.0, 0.035]]},
-        "walls": {"kind": "rough"},
-        "solver": {"criterion": "flow", "tolerance": 1e-2, "overlap_tolerance": 3e-3},
-        "output": {"log_every": 10, "checkpoint_every": 0},
-        "stages": stages,
-    }
+    d = rough_layer(100, [[0.02, 0.0], [0.0, 0.035]], stages, 6, gravity=[0.0, -9.81],
+                    contact={"restitution_normal": 0.3})
     res = run_case(case_from_dict(d), tmp_path / "run")
     assert res.exit_code == 0, res.message
     log = pd.read_csv(tmp_path / "run" / "log.csv")
@@ -498,33 +478,13 @@ def test_interrupted_wall_run_resumes_bitwise(tmp_path):
     """A rough-wall layer under gravity with a stress-controlled, sliding top wall, interrupted (SIGINT) between
     checkpoints and resumed with `cdsim resume`: the log, every snapshot (walls included) and the final
     checkpoint equal the uninterrupted run's bit for bit."""
-    import os
-    import signal
-
-    from test_faults import assert_same_run, patched_stepper
-
-    from cdsim.run import resume_run
+    from test_faults import assert_interrupted_run_resumes_bitwise
 
     ctl = {"xx": {"strain_rate": 0.0}}
     stages = [{"name": "compress", "until": {"steps": 300}, "control": ctl,
                "walls": {"top": {"normal": {"stress": 5.0e3}}}},
               {"name": "shear", "until": {"steps": 300}, "control": ctl,
                "walls": {"top": {"normal": {"stress": 5.0e3}, "x": {"velocity": 0.2}}}}]
-    d = {
-        "simulation": {"dimension": 2, "dt": 2e-4, "seed": 8, "gravity": [0.0, -9.81]},
-        "particles": {"count": 80, "density": 2600.0,
-                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
-        "contact": {"friction": 0.5},
-        "cell": {"h": [[0.02, 0.0], [0.0, 0.03]]},
-        "walls": {"kind": "rough"},
-        "solver": {"criterion": "flow", "tolerance": 1e-2, "overlap_tolerance": 3e-3},
-        "output": {"log_every": 10, "snapshot_every": 100, "checkpoint_every": 150},
-        "stages": stages,
-    }
-    ref = tmp_path / "ref"
-    assert run_case(case_from_dict(d), ref).exit_code == 0
-    out = tmp_path / "r"
-    with patched_stepper(lambda st, rep: os.kill(os.getpid(), signal.SIGINT), at_step=407):
-        assert run_case(case_from_dict(d), out).exit_code == 130
-    assert resume_run(out).exit_code == 0
-    assert_same_run(out, ref)
+    d = rough_layer(80, [[0.02, 0.0], [0.0, 0.03]], stages, 8, gravity=[0.0, -9.81],
+                    output={"snapshot_every": 100, "checkpoint_every": 150})
+    assert_interrupted_run_resumes_bitwise(d, tmp_path, 407)
