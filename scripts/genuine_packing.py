@@ -1,0 +1,147 @@
+"""Genuine large packings (issue 13): a gas of N grains brought to a dense sheared state without tiling, then the
+solver measured on it at the default settings.
+
+    python scripts/genuine_packing.py --dim 2 --n 1000 10000 100000 [--out runs/genuine]
+
+Protocol (the scene of cdsim/bench_speed.py: radii uniform in [0.8, 1.2] mm, rho = 2600, mu = 0.5, dt = DT):
+  1. the generator's gas (2D at phi 0.8, 3D at 0.4: seconds at 10^5);
+  2. compression by stress control of every component to P0 = 10 kPa, COMPRESS steps, with the flow rule at
+     PREP_TOLERANCE (a preparation needs a dense packing, not an accurate path: the loose tolerance costs tens
+     of sweeps per step instead of the hundreds of the default at the end of a compression);
+  3. SHEAR steps of the benchmark's simple shear at constant sigma_yy = P0 (shear_at_constant_pressure), at
+     the same loose tolerance;
+  4. MEASURE steps more of that shear at the default solver settings (change rule, 1e-3): iterations per step,
+     seconds per step (one core), and their fitted exponents against N.
+Writes a table (Markdown) and a JSON next to it; the prepared states are kept (checkpoint files).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+COMPRESS = 300
+SHEAR = 100
+MEASURE = 10
+PREP_TOLERANCE = 0.1
+
+
+def shear_at_constant_pressure(dim: int) -> dict:
+    """The benchmark's simple shear (xy rate bench_speed.RATE, I ~ 1e-3) with sigma_yy held at P0: at fixed
+    volume a packing of rigid grains just compressed to P0 unloads (nothing holds its contacts closed) and
+    flows at almost no pressure, so the dense sheared state needs the normal stress imposed (as
+    bench_speed.sheared_problems does)."""
+    from cdsim import bench_speed as bs
+
+    stage = bs.shear_stage(dim)
+    stage["control"]["yy"] = {"stress": bs.P0}
+    return stage
+
+
+def prepare_genuine(dim: int, n: int, friction: float, seed: int, out: Path, log=print):
+    from cdsim import bench_speed as bs
+    from cdsim.config import case_from_dict
+    from cdsim.initial import initial_state
+    from cdsim.io.checkpoint import save_state
+    from cdsim.renumber import spatially_ordered
+
+    loose = {"criterion": "flow", "tolerance": PREP_TOLERANCE, "max_iterations": 5000}
+    d = bs.case_dict(n, friction, seed, [bs.iso_stage(dim), shear_at_constant_pressure(dim)], dim=dim)
+    d["solver"] = loose
+    case = case_from_dict(d)
+    t0 = time.perf_counter()
+    st = spatially_ordered(initial_state(case))
+    t_gas = time.perf_counter() - t0
+    stp = bs.make_stepper(case, st, 0)
+    t1 = time.perf_counter()
+    its = []
+    for _ in range(COMPRESS):
+        its.append(stp.step(st).iterations)
+    t_comp = time.perf_counter() - t1
+    phi_c = stp.packing_fraction(st)
+    st.hdot[:] = 0.0
+    stp = bs.make_stepper(case, st, 1)
+    t2 = time.perf_counter()
+    for _ in range(SHEAR):
+        rep = stp.step(st)
+        its.append(rep.iterations)
+    t_shear = time.perf_counter() - t2
+    save_state(st, out / f"genuine_{dim}d_N{n}_mu{friction:g}_s{seed}.h5")
+    info = {"gas_s": t_gas, "compress_s": t_comp, "shear_s": t_shear, "phi_compressed": phi_c,
+            "phi": stp.packing_fraction(st), "Z": rep.coordination, "prep_sweeps_mean": float(np.mean(its))}
+    log(f"  N={n}: gas {t_gas:.1f} s, {COMPRESS} compression steps {t_comp:.1f} s (phi {phi_c:.4f}), {SHEAR} shear "
+        f"steps {t_shear:.1f} s (phi {info['phi']:.4f}, Z {rep.coordination:.2f}), {info['prep_sweeps_mean']:.0f} "
+        "sweeps per step")
+    return case, st, info
+
+
+def measure_default(dim: int, n: int, friction: float, seed: int, st):
+    """MEASURE steps of the shear at the default solver settings, one core: (median s per step, median sweeps)."""
+    from cdsim import bench_speed as bs
+    from cdsim.config import case_from_dict
+
+    d = bs.case_dict(n, friction, seed, [bs.iso_stage(dim), shear_at_constant_pressure(dim)], dim=dim)
+    d["solver"] = {"max_iterations": 5000}
+    case = case_from_dict(d)
+    stp = bs.make_stepper(case, st, 1)
+    stp.step(st)   # compile / warm up
+    times, its, conv = [], [], []
+    for _ in range(MEASURE):
+        t = time.perf_counter()
+        rep = stp.step(st)
+        times.append(time.perf_counter() - t)
+        its.append(rep.iterations)
+        conv.append(rep.converged)
+    return float(np.median(times)), float(np.median(its)), float(np.mean(conv)), rep.residual
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dim", type=int, default=2)
+    ap.add_argument("--n", type=int, nargs="+", default=[1000, 10000, 100000])
+    ap.add_argument("--friction", type=float, default=0.5)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", default="runs/genuine")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    import numba
+
+    numba.set_num_threads(1)
+    rows = []
+    for n in a.n:
+        _, st, info = prepare_genuine(a.dim, n, a.friction, a.seed, out)
+        t, it, conv, res = measure_default(a.dim, n, a.friction, a.seed, st)
+        rows.append({"n": n, **info, "s_per_step": t, "sweeps": it, "converged": conv, "residual": res})
+        print(f"  N={n}: default solver {t:.3f} s per step, {it:.0f} sweeps (converged {conv:.0%})", flush=True)
+    fit = {}
+    if len(rows) >= 2:
+        x = np.log([r["n"] for r in rows])
+        fit["sweeps_exponent"] = float(np.polyfit(x, np.log([r["sweeps"] for r in rows]), 1)[0])
+        fit["time_exponent"] = float(np.polyfit(x, np.log([r["s_per_step"] for r in rows]), 1)[0])
+    lines = [f"Genuine packings, {a.dim}D, mu = {a.friction:g} (scripts/genuine_packing.py): preparation at the flow "
+             f"rule {PREP_TOLERANCE:g}, then {MEASURE} shear steps at the default solver, one core", "",
+             "| N | gas s | compression s (steps) | shear s (steps) | prep sweeps/step | phi | Z | default: s/step | "
+             "sweeps/step | converged | residual |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['n']} | {r['gas_s']:.1f} | {r['compress_s']:.1f} ({COMPRESS}) | "
+                     f"{r['shear_s']:.1f} ({SHEAR}) | "
+                     f"{r['prep_sweeps_mean']:.0f} | {r['phi']:.4f} | {r['Z']:.2f} | {r['s_per_step']:.3f} | "
+                     f"{r['sweeps']:.0f} | {r['converged']:.0%} | {r['residual']:.1e} |")
+    if fit:
+        lines += ["", f"fitted exponents against N: sweeps {fit['sweeps_exponent']:.2f}, time per step "
+                      f"{fit['time_exponent']:.2f}"]
+    text = "\n".join(lines) + "\n"
+    (out / f"genuine_{a.dim}d.md").write_text(text)
+    (out / f"genuine_{a.dim}d.json").write_text(json.dumps({"rows": rows, "fit": fit}, indent=2))
+    print(text)
+    return 0 if all(math.isfinite(r["s_per_step"]) for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
