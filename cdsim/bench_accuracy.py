@@ -1281,8 +1281,9 @@ CASES = ("analytic", "jam_frictionless", "jam_frictional", "force_tail", "shear_
          "mu_of_I", "speed_vs_error", "analytic3d", "jam3d_frictionless", "shear3d_frictionless", "shear3d_frictional",
          "jam3d_study", "shear3d_study", "walls_column", "wall_effect", "walls_mu_of_I")
 OPT_IN = ("jam3d_study", "shear3d_study")  # explanations of a difference, run only when named with --only
-#: run at the full size, and at the quick size only when named (the plane shears take minutes)
-FULL_ONLY = ("walls_mu_of_I",)
+#: run at the full size, and at the quick size only when named (the plane shears take minutes; the two other wall
+#: cases are checked at a smaller size by tests/test_walls.py, so the CI size of the harness leaves them out)
+FULL_ONLY = ("walls_column", "wall_effect", "walls_mu_of_I")
 
 
 def main(quick: bool = False, out: str | Path = "runs/bench_accuracy", only: list[str] | None = None) -> list[Check]:

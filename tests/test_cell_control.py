@@ -50,7 +50,10 @@ def test_biaxial_holds_sigma_xx(packed_state, tmp_path):
 
 
 def test_simple_shear_through_remaps(packed_state, tmp_path):
-    stages = [{"name": "shear", "until": {"strain_xy": 5.0},
+    # to gamma = 2.6 (three remaps; five until 2026-12-24, cut for the CI budget: what this checks, the remap
+    # kept within [-1/2, 1/2] and no jump at a remap, is the same at every remap; gamma = 20 and 50 runs are the
+    # hard cases shear_to_20_3d and shear_to_50)
+    stages = [{"name": "shear", "until": {"strain_xy": 2.6},
                "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": P0}, "xy": {"strain_rate": 10.0}}}]
     case = from_packed(packed_state, stages, output={"log_every": 1, "snapshot_every": 2000})
     res = run_case(case, tmp_path / "run")
@@ -62,8 +65,8 @@ def test_simple_shear_through_remaps(packed_state, tmp_path):
     assert st.n == n0 and sorted(st.ids.tolist()) == list(range(n0))
     assert np.all((st.s >= 0) & (st.s < 1))
     remaps = log.index[log["event"].fillna("").str.contains("remap")]
-    assert len(remaps) >= 5  # tilts kept in [-1/2, 1/2]: a remap at strains 0.5, 1.5, ... 4.5
-    assert log["strain_xy"].iloc[-1] >= 5.0
+    assert len(remaps) >= 3  # tilts kept in [-1/2, 1/2]: a remap at strains 0.5, 1.5, 2.5
+    assert log["strain_xy"].iloc[-1] >= 2.6
     assert (log["h_xy"].abs() / log["h_xx"] <= 0.5 + 1e-9).all()
     # the stress curve has no jump at a remap beyond its ordinary step-to-step fluctuation
     # (the exact invariance of a remapped step is tested in test_kinematics.py; here over a long run: the

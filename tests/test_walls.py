@@ -488,3 +488,18 @@ def test_interrupted_wall_run_resumes_bitwise(tmp_path):
     d = rough_layer(80, [[0.02, 0.0], [0.0, 0.03]], stages, 8, gravity=[0.0, -9.81],
                     output={"snapshot_every": 100, "checkpoint_every": 150})
     assert_interrupted_run_resumes_bitwise(d, tmp_path, 407)
+
+
+def test_wall_accuracy_cases_at_a_small_size(tmp_path):
+    """The wall cases of cdsim bench accuracy (cdsim/bench_walls.py), which its CI size leaves out: the column
+    (50 disks) passes its exact check, the bottom wall carrying the weight; the wall-effect profile (its quick
+    size) has its first peak within one diameter of the wall and a core packing fraction of a dense packing."""
+    from cdsim import bench_walls
+
+    size = dict(bench_walls.WALL_SIZES["quick"], n_column=50)
+    checks, info = bench_walls.case_column(tmp_path, size)
+    assert checks[0].passed, checks[0]
+    assert info["wall_stress"] == pytest.approx(info["weight"], rel=1e-3)
+    checks, info = bench_walls.case_wall_effect(tmp_path, size)
+    assert 0.0 < info["first_peak_d"] < 1.0
+    assert 0.5 < info["core_phi"] < 0.9
