@@ -535,6 +535,10 @@ def _check_stage_walls(st: Stage, where: str, dim: int, walls: bool) -> list[tup
     probs = []
     for name in WALL_NAMES:
         m = getattr(st.walls, name)
+        if isinstance(m.normal, WallStress) and m.normal.stress < 0:
+            probs.append((f"{where}.walls.{name}.normal.stress",
+                          f"{m.normal.stress} < 0: cohesionless rigid grains cannot pull a wall (compression is "
+                          "positive)"))
         if dim == 2 and m.y is not None:
             probs.append((f"{where}.walls.{name}.y", "in 2D the walls bound y: their tangential axis is x "
                                                      "(use normal and x)"))

@@ -726,6 +726,14 @@ def _divergence(st: SimState, rep: StepReport, dt: float) -> tuple[str, str, str
                 f"det h = {det:.3g})",
                 "an imposed strain rate with |rate| dt >= 1, or a stress-controlled cell far too light "
                 "(cell.mass) with cell.max_strain_rate raised")
+    if st.walls is not None:
+        a = st.dim - 1
+        room = 2.0 * float(st.radius.max())
+        if st.walls.pos[0] < room or st.walls.pos[1] > st.h[a, a] - room:
+            return ("the walls", f"left the box along the bounded axis (planes at {st.walls.pos[0]:.4g} and "
+                    f"{st.walls.pos[1]:.4g} m in a box of {st.h[a, a]:.4g} m; cdsim/walls.py, BOX_ROOM)",
+                    "a wall moving outwards without end: an imposed outward velocity for too long, or a "
+                    "stress-controlled wall over a layer that keeps dilating")
     if rep.wall_crossings:
         return ("the walls", f"were crossed: {rep.wall_crossings} grain centre(s) lie beyond a wall",
                 "contacts with a wall closing faster than the solver holds them: dt too large for the wall's "

@@ -503,3 +503,14 @@ def test_wall_accuracy_cases_at_a_small_size(tmp_path):
     checks, info = bench_walls.case_wall_effect(tmp_path, size)
     assert 0.0 < info["first_peak_d"] < 1.0
     assert 0.5 < info["core_phi"] < 0.9
+
+
+def test_a_wall_leaving_the_box_stops_the_run(tmp_path):
+    """A wall driven outwards without end reaches the edge of the box that holds the layer (cdsim/walls.py,
+    BOX_ROOM): the divergence guard stops the run there (exit 1) and says so, before a grain could meet the
+    periodic image of the other wall."""
+    stages = [{"until": {"steps": 400}, "control": {"xx": {"strain_rate": 0.0}},
+               "walls": {"top": {"normal": {"velocity": 1.0}}}}]
+    res = run_case(_layer_case(tmp_path, stages), tmp_path / "run")
+    assert res.exit_code == 1
+    assert "left the box" in res.message
