@@ -232,7 +232,10 @@ class Stepper:
         nm = self.nm
         ke_t0, ke_r0, _, vmax = B.kinetic(st.v[:nm], st.w[:nm], st.mass[:nm], st.inertia[:nm], K0)
         if self.walls_on:
-            vmax = max(vmax, float(np.abs(st.walls.vel).max()))
+            # the alert distance bounds relative speeds: with walls the centre of mass moves (gravity, a wall
+            # dragging the layer) and the walls move, so the speeds against a wall add those to the fluctuation
+            v_com = float(np.linalg.norm(st.mass[:nm] @ st.v[:nm])) / float(st.mass[:nm].sum())
+            vmax = vmax + v_com + float(np.linalg.norm(st.walls.vel, axis=1).max())
         hdot0 = st.hdot
         L0 = hdot0 @ hinv
         # ---- 3. alert distance and neighbour list
