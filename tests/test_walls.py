@@ -514,3 +514,23 @@ def test_a_wall_leaving_the_box_stops_the_run(tmp_path):
     res = run_case(_layer_case(tmp_path, stages), tmp_path / "run")
     assert res.exit_code == 1
     assert "left the box" in res.message
+
+
+def test_imposed_wall_shear_stress_below_yield_is_carried(tmp_path):
+    """The top wall under a normal stress sigma and a shear stress tau = 0.15 sigma (below the layer's yield
+    stress ratio, ~0.3 for mu = 0.5): the layer creeps, then stops; at equilibrium (the rule checks every
+    stress-controlled wall degree of freedom) the top wall applies tau, the bottom wall -tau, within 1 % of sigma."""
+    sigma, tau = 1.0e4, 1.5e3
+    ctl = {"xx": {"strain_rate": 0.0}}
+    stages = [{"name": "compress", "until": {"equilibrium": True, "max_steps": 6000}, "control": ctl,
+               "walls": {"top": {"normal": {"stress": sigma}}}},
+              {"name": "load", "until": {"equilibrium": True, "max_steps": 6000}, "control": ctl,
+               "walls": {"top": {"normal": {"stress": sigma}, "x": {"stress": tau}}}}]
+    d = rough_layer(100, [[0.02, 0.0], [0.0, 0.035]], stages, 9)
+    res = run_case(case_from_dict(d), tmp_path / "run")
+    assert res.exit_code == 0, res.message
+    last = pd.read_csv(tmp_path / "run" / "log.csv").iloc[-1]
+    assert last.wall_top_shear_x == pytest.approx(tau, abs=0.01 * sigma)
+    assert last.wall_bottom_shear_x == pytest.approx(-tau, abs=0.01 * sigma)
+    assert last.wall_top_normal_stress == pytest.approx(sigma, rel=1e-2)
+    assert abs(last.wall_top_displacement_x) > 0.0   # it crept before it stopped
