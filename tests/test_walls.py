@@ -234,6 +234,11 @@ def test_imposed_wall_stress_is_the_layer_stress(tmp_path):
     d_mean = 2.0e-3
     core = frame_profiles(fr, np.array([2 * d_mean, gap - 2 * d_mean]), 2600.0)
     assert core["sigma"][0, 1, 1] == pytest.approx(sigma, rel=1e-2)
+    # cdsim analyze's contact stress of the snapshot: over the layer, the flat-wall contacts included
+    from cdsim.post.analyze import contact_stress, frame_contacts
+
+    cs = contact_stress(fr, frame_contacts(fr))
+    assert cs["total"][1][1] == pytest.approx(last.stress_yy, rel=1e-3)
 
 
 def test_checkpoint_round_trip_with_walls_is_bitwise(tmp_path):

@@ -106,7 +106,9 @@ def frame_contacts(frame: dict) -> dict:
     """Force-bearing contacts of a frame: indices i, j, branch l, normal n, f_n, f_t (nc,...)."""
     fn = np.asarray(frame["normal_force"], dtype=float)
     pi = np.asarray(frame["particle_i"])
-    keep = (fn > 0) & (pi >= 0)
+    # (runs with walls: a contact with a flat wall has particle_j -1 or -2; it is no grain-grain contact and is
+    # left out here: fabric, coordination and rattlers are those of the grains; contact_stress adds the walls')
+    keep = (fn > 0) & (pi >= 0) & (np.asarray(frame["particle_j"]) >= 0)
     ca = np.asarray(frame["contact_a"], dtype=float)[keep]
     cb = np.asarray(frame["contact_b"], dtype=float)[keep]
     ft = np.asarray(frame["tangential_force"], dtype=float)[keep]
@@ -379,7 +381,24 @@ def contact_stress(frame: dict, contacts: dict, density: float | None = None) ->
         f = contacts["fn"][:, None] * n + contacts["ft"][:, None] * t
     else:
         f = contacts["fn"][:, None] * n + np.asarray(contacts["ft"]).reshape(len(n), d)
-    sig_c = np.einsum("ci,cj->ij", f, contacts["branch"]) / V
+    moment = np.einsum("ci,cj->ij", f, contacts["branch"])
+    if "wall_position" in frame:
+        # a run with walls: the layer between the planes is the volume, and the flat-wall contacts (lines from
+        # the grain centre to the plane, particle_j < 0) add their moment, as the run's own stress does
+        # (docs/walls.md); a rough wall's glue term is not in the snapshot: its contacts count as they are
+        pos = np.asarray(frame["wall_position"], dtype=float)
+        V = float(abs(np.prod(np.diag(h)[: d - 1]))) * float(pos[1] - pos[0])
+        wsel = (np.asarray(frame["normal_force"]) > 0) & (np.asarray(frame["particle_j"]) < 0)
+        if np.any(wsel):
+            wl = (np.asarray(frame["contact_b"], dtype=float) - np.asarray(frame["contact_a"], dtype=float))[wsel]
+            wn = wl / np.linalg.norm(wl, axis=1)[:, None]
+            ft = np.asarray(frame["tangential_force"], dtype=float)[wsel]
+            if d == 2:
+                wf = frame["normal_force"][wsel][:, None] * wn + ft[:, None] * np.stack([-wn[:, 1], wn[:, 0]], 1)
+            else:
+                wf = frame["normal_force"][wsel][:, None] * wn + ft.reshape(len(wn), d)
+            moment = moment + np.einsum("ci,cj->ij", wf, wl)
+    sig_c = moment / V
     out = {"volume": V, "contact": sig_c.tolist()}
     sig = sig_c.copy()
     if density is not None:
