@@ -344,7 +344,8 @@ WALL_TANGENTS = {2: ("x",), 3: ("x", "y")}
 
 
 class Walls(_Model):
-    """[walls]: two flat walls bound the last axis (y in 2D, z in 3D); the other axes stay periodic (seed §5).
+    """[walls]: two walls (planes, bare or with glued grains) bound the last axis (y in 2D, z in 3D); the other
+    axes stay periodic (seed §5).
     The layer between them is the cell's last axis: h_dd of cell.h, or of the cell that cell.packing_fraction
     sizes."""
 
