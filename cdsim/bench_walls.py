@@ -110,16 +110,18 @@ def case_wall_effect(work: Path, size: dict) -> tuple[list[Check], dict]:
     height = n * math.pi * 1.03e-6 / (0.55 * width)
     stage = {"name": "compress", "until": {"equilibrium": True, "max_time": 3.0},
              "control": {"xx": {"strain_rate": 0.0}}, "walls": {"top": {"normal": {"stress": P0}}}}
-    profs = []
     dmean = 2.0e-3
+    frames = []
     for seed in size["effect_seeds"]:
         d = _walls_case(n, [[width, 0.0], [0.0, height]], [stage], 500 + seed, snapshot_every=100000, tol=1e-2)
         out = work / f"wall_effect_{seed}"
-        res, log = _run(d, out)
-        fr = RunFolder(out).frame(-1)
-        gap = float(fr["wall_position"][1] - fr["wall_position"][0])
-        half = 0.5 * gap
-        edges = np.arange(0.0, half + 1e-12, dmean / 8.0)
+        _run(d, out, reuse=True)   # (reuse: a finished run of the very same case is kept)
+        frames.append(RunFolder(out).frame(-1))
+    # the same slabs for every seed: up to the smallest half gap
+    half = min(0.5 * float(fr["wall_position"][1] - fr["wall_position"][0]) for fr in frames)
+    edges = np.arange(0.0, half + 1e-12, dmean / 8.0)
+    profs = []
+    for fr in frames:
         # the bottom half from the bottom wall, the top half mirrored from the top wall
         bottom = frame_profiles(fr, edges, RHO)["phi"]
         mirrored = dict(fr)
