@@ -13,6 +13,7 @@ from pathlib import Path
 import typer
 
 from cdsim import __version__
+from cdsim.templates import TEMPLATES
 
 # rich_markup_mode=None: click's plain help. typer's rich help panel (typer.rich_utils) prints every option's
 # display_type_rich(), flags included, so every flag (--quiet, --json, --help) read "<bool>"; the plain
@@ -129,9 +130,7 @@ def resume(run_dir: Path = typer.Argument(..., metavar="RUN", help="run folder w
 
 
 @app.command()
-def init(scene: str = typer.Argument(..., metavar="SCENE",
-                                     help="demo | iso-compression | biaxial | simple-shear | mixed | "
-                                          "iso-compression-3d | triaxial-3d | simple-shear-3d | jamming-3d"),
+def init(scene: str = typer.Argument(..., metavar="SCENE", help=" | ".join(TEMPLATES)),
          output: Path | None = typer.Option(None, "-o", "--output", help="file to write (default SCENE.toml)"),
          overwrite: bool = typer.Option(False, "--overwrite", help="replace the file if it exists")):
     """Write a commented template case for a named scene."""
