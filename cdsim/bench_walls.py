@@ -27,6 +27,8 @@ from cdsim.bench_accuracy import BIDISPERSE, P0, RHO, Check, _run
 G = 9.81
 #: the core of the plane-shear layer: slabs further than this from either wall (in mean diameters)
 CORE_D = 5.0
+#: the plane shears' time step keeps the top wall's displacement per step below this many mean diameters
+WALL_STEP_D = 0.1
 
 WALL_SIZES = {
     "quick": dict(n_column=120, n_effect=300, effect_seeds=(1,), n_ps=300, ps_I=(1e-3, 1e-2, 1e-1), ps_strain=2.0),
@@ -187,9 +189,12 @@ def case_walls_mu_of_inertial(work: Path, size: dict, periodic_points: list | No
                    "walls": {"top": {"normal": {"stress": P0}}}},
                   {"name": "shear", "until": {"time": t_shear}, "control": ctl,
                    "walls": {"top": {"normal": {"stress": P0}, "x": {"velocity": V}}}}]
-        snap = max(1, int(t_shear / 2e-4 / 40))
+        # the top wall may move at most WALL_STEP_D mean diameters per step (at I = 0.1 and a gap of ~40 <d> it
+        # runs at 7 m/s: at dt = 2e-4 s that is 0.6 <d> per step, and the run stopped on a runaway grain)
+        dt = min(2e-4, WALL_STEP_D * dmean / V)
+        snap = max(1, int(t_shear / dt / 40))
         d = _walls_case(n, [[width, 0.0], [0.0, height]], stages, 601, friction=0.4, kind="rough",
-                        radius=BIDISPERSE, snapshot_every=snap, tol=1e-2, log_every=50)
+                        radius=BIDISPERSE, snapshot_every=snap, tol=1e-2, log_every=50, dt=dt)
         out = work / f"walls_muI_{k}"
         res, log = _run(d, out)
         window = (0.5 * size["ps_strain"], size["ps_strain"])
