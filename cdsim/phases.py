@@ -62,9 +62,9 @@ def glue_contacts(n, nm, nb, glued_wall, C: Contacts, with_J: bool, inv_m) -> in
     return walls.glue_contacts(contact.DIM[C.ds.shape[1]], n, nm, nb, glued_wall, C, with_J, inv_m)
 
 
-def wall_crossings(ng, s, h, wall_pos, radius):
-    """(grain centres beyond a wall, smallest centre-to-wall distance / radius) over the first ng grains."""
-    return walls.wall_crossings(contact.DIM[s.shape[1]], ng, s, h, wall_pos, radius)
+def wall_crossings(ng, s, h, wall_pos) -> int:
+    """The number of the first ng grains whose centre lies beyond a wall."""
+    return walls.wall_crossings(contact.DIM[s.shape[1]], ng, s, h, wall_pos)
 
 
 def warm_start(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody) -> None:

@@ -413,7 +413,7 @@ class Stepper:
         if self.walls_on:
             ws.pos = ws.pos + dt * ws.vel[:, d - 1]
             ws.disp = ws.disp + dt * ws.vel
-            crossings = int(B.wall_crossings(nm, st.s, h_new, ws.pos, st.radius)[0])
+            crossings = int(B.wall_crossings(nm, st.s, h_new, ws.pos))
         # ---- 7. modular remap
         remapped = False
         if self.case.cell.remap:

@@ -17,8 +17,6 @@ touching wall w (0 bottom, 1 top):
   pair = 2 i + w        the wall warm-start slot (wallP (N, 2, d))
 """
 
-import math
-
 import numpy as np
 
 from cdsim.core import jit
@@ -192,18 +190,13 @@ def glue_contacts(dim, n, nm, nb, glued_wall, C, with_J, inv_m):
 
 
 @jit
-def wall_crossings(dim, ng, s, h, wall_pos, radius):
-    """Number of grains whose centre lies beyond a wall, and the smallest centre-to-wall distance over radius
-    (a solver that lets a grain through a wall is a failure the run stops on)."""
-    d = len(dim)
-    a = d - 1
+def wall_crossings(dim, ng, s, h, wall_pos):
+    """Number of the first ng grains whose centre lies beyond a wall (a solver that lets a grain through a wall is
+    a failure the run stops on)."""
+    a = len(dim) - 1
     bad = 0
-    worst = math.inf
     for i in range(ng):
         y = h[a, a] * s[i, a]
-        lo = y - wall_pos[0]
-        hi = wall_pos[1] - y
-        if lo <= 0.0 or hi <= 0.0:
+        if y <= wall_pos[0] or y >= wall_pos[1]:
             bad += 1
-        worst = min(worst, min(lo, hi) / radius[i])
-    return bad, worst
+    return bad
