@@ -30,10 +30,10 @@ Cases, 3D (spheres, P0 = 10 kPa, dt = 1e-4 s ~ 0.1 t_i):
 Writes accuracy.md, accuracy.csv and figures into --out (default runs/bench_accuracy).
 
 The p -> 0 extrapolation of the jamming values: soft-grain codes reach the jamming point only as p -> 0
-(their packing fraction grows with the overlaps). CD grains are rigid: overlaps stay within the solver's
-overlap allowance (1e-4 diameters) at any pressure, so packing fraction and coordination are independent of
-p up to z * 1e-4 ~ 4e-4 in packing fraction. The harness checks this instead of extrapolating: the
-packing is compressed to p0, then to 10 p0, and the change is reported.
+(their packing fraction grows with the overlaps). CD grains are rigid: overlaps stay near the solver's
+overlap pull-back level (1e-4 diameters, half the allowance at tolerance 1e-4) at any pressure, so packing
+fraction and coordination are independent of p up to z * 1e-4 ~ 4e-4 in packing fraction. The harness checks
+this instead of extrapolating: the packing is compressed to p0, then to 10 p0, and the change is reported.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ import copy
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -1061,7 +1061,8 @@ def write_report(out: Path, checks: list[Check], extra: dict, size_name: str) ->
 
     rows = [asdict(c) for c in checks]
     with open(out / "accuracy.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        # (a run of --only speed_vs_error judges nothing: the header alone)
+        w = csv.DictWriter(f, fieldnames=[fl.name for fl in fields(Check)])
         w.writeheader()
         w.writerows(rows)
     lines = [f"# cdsim accuracy ({size_name} size)", "",

@@ -80,3 +80,16 @@ def test_crystal_order_tells_a_crystal_from_a_gas():
     gas = np.random.default_rng(0).random((500, 3)) * 8.0
     o = crystal_order({"h": np.eye(3) * 8.0, "position": gas, "radius": np.full(500, 0.5)})
     assert o["Q6"] < 0.05 and o["crystal_fraction"] < 0.01
+
+
+def test_report_of_a_run_that_judges_nothing(tmp_path):
+    """`cdsim bench accuracy --only speed_vs_error` judges no value: its report is the table header alone (it
+    used to stop on an IndexError after the study had run)."""
+    import csv
+
+    from cdsim.bench_accuracy import Check, write_report
+
+    write_report(tmp_path, [], {"machine": "m", "wall_s": 1.0}, "quick")
+    with open(tmp_path / "accuracy.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows == [list(Check.__dataclass_fields__)]
