@@ -253,11 +253,13 @@ class Solver(_Model):
                        "its own copy of the cell, summed after the strips); 1 = serial"
     )
     overlap_tolerance: Literal["auto"] | NonNegFloat = Field(
-        "auto", description="overlap allowance, fraction of the mean diameter: deeper overlaps are pulled back; "
-                            "auto = max(1e-4, tolerance) (1e-4 with criterion flow)"
+        "auto", description="overlap allowance, fraction of the mean diameter: a converged solve leaves no "
+                            "end-of-step overlap deeper (it sweeps on until none is); overlaps deeper than half "
+                            "of it are pulled back to half of it; auto = 2 max(1e-4, tolerance) (2e-4 with "
+                            "criterion flow); 0 = pulled back to contact, no bound"
     )
     overlap_correction: Literal["velocity", "position"] = Field(
-        "velocity", description="how an overlap deeper than the allowance is removed: velocity = a separation "
+        "velocity", description="how an overlap deeper than half the allowance is removed: velocity = a separation "
                                 "velocity in the contact law (it stays in the grains as kinetic energy); position = "
                                 "split impulse, a position-level correction that changes no velocity "
                                 "(cdsim/core/correction.py)"

@@ -74,14 +74,17 @@ def warm_start(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody) -> None:
 
 
 def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, max_it, rule, relax=1.0,
-          tangential=True, order=None, symmetric=False, blocks=None, kernel=None, apgd_work=None, newton=False):
+          tangential=True, order=None, symmetric=False, blocks=None, kernel=None, apgd_work=None, newton=False,
+          dt=0.0, bound=np.inf):
     """Nonlinear Gauss-Seidel (cdsim/core/sweep.py). order: a contact permutation (default: the contact order);
     blocks: (bstart, nblocks, part) of sweep.strip_blocks for the strip-parallel sweep (nblocks > 1; one block
     is the serial sweep over order); kernel: the sweep kernel, None or d the d-specialised one, 0 the generic
     reference sweep. rule: the stopping rule, sweep.RULE_QUAD / RULE_MAX / RULE_ERROR / RULE_RESIDUAL (a bool is
     the older use_max: False quad, True max). apgd_work: an APGDWork selects the accelerated projected gradient instead
     (solve_apgd: rule must be RULE_RESIDUAL; order, symmetric, blocks, kernel, relax unused); newton=True the
-    semismooth Newton method (cdsim/newton.py, same conditions). Returns
+    semismooth Newton method (cdsim/newton.py, same conditions). bound (with dt): the overlap allowance [m] that
+    a converged Gauss-Seidel solve keeps every predicted end-of-step overlap within (sweep.solve; inf: none; the
+    APGD and Newton solves do not take one). Returns
     (iterations, converged, the rule's last value).
 
     The variant reaches sweep.solve as argument TYPES (None or not: see there), so that numba compiles, and
@@ -108,7 +111,8 @@ def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, m
     else:
         bstart, nblocks, part = blocks
     return sweep.solve(n, contact.DIM[d], reference, perm, True if symmetric else None, bstart, nblocks, part, C, v,
-                       w, inv_m, inv_I, cell, mu, relax, tangential, tol, min_it, max_it, int(rule))
+                       w, inv_m, inv_I, cell, mu, relax, tangential, tol, min_it, max_it, int(rule), float(dt),
+                       float(bound))
 
 
 class APGDWork:

@@ -27,6 +27,7 @@ from cdsim.cell import integer_inverse, inverse, remap_matrix, volume
 from cdsim.config import Case
 from cdsim.control import CellControl
 from cdsim.core.cellbody import clip_cell_rate
+from cdsim.core.contact import PULL_BACK_FRACTION
 from cdsim.core.sweep import RULES, strip_blocks
 from cdsim.detect import Detector, unlisted_gap_bound
 from cdsim.state import Contacts, Energy, SimState, grain_volume
@@ -140,14 +141,22 @@ class Stepper:
         # the tolerance-induced overlap error per step grows with the tolerance: an allowance below it makes
         # the pull-back fire every step and keeps a packing at rest jittering (docs/accuracy.md)
         # (the flow rule's tolerance is a ratio of speeds, no impulse ratio: its auto allowance is the floor)
-        auto = 1e-4 if self.flow_rule else max(1e-4, self.tol)
+        # The allowance is a bound: no predicted end-of-step overlap passes it once a solve has converged (the
+        # solve sweeps on until none does, sweep.solve's bound). The pull-back starts, and aims, at
+        # PULL_BACK_FRACTION of it, so that every contact of a solution that meets the stopping rule keeps room
+        # below the bound; the auto bound puts the pull-back where the earlier auto allowance was.
+        auto = (1e-4 if self.flow_rule else max(1e-4, self.tol)) / PULL_BACK_FRACTION
         allowance = auto if sv.overlap_tolerance == "auto" else float(sv.overlap_tolerance)
-        self.overlap_tol = allowance * 2.0 * rmean
+        self.overlap_tol = PULL_BACK_FRACTION * allowance * 2.0 * rmean
+        # (0: overlaps are pulled back to contact, no room, no bound)
+        self.overlap_bound = allowance * 2.0 * rmean if allowance > 0.0 else np.inf
         # the overlap deeper than the allowance is removed by the contact law's velocity target (velocity) or by
         # the split-impulse position correction after the solve (position: the law only keeps overlaps from
         # growing, an infinite allowance for the velocity target; cdsim/core/correction.py)
         self.position_correction = sv.overlap_correction == "position"
         self.velocity_allowance = np.inf if self.position_correction else self.overlap_tol
+        if self.position_correction:
+            self.overlap_bound = np.inf  # the position correction removes overlaps after the solve
         self.corr_work = None
         self.v_pos = np.zeros_like(state.v) if self.position_correction else None
         self.detector = Detector(self.dim, state.n, threads=self.threads)
@@ -318,7 +327,8 @@ class Stepper:
             iters, conv, crit = B.solve(n_act, C, st.v, st.w, self.inv_mass, self.inv_inertia, cell, self.mu,
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential, order=self.perm[:n_act],
-                                        blocks=(self.bstart, self.threads, self.part))
+                                        blocks=(self.bstart, self.threads, self.part), dt=dt,
+                                        bound=self.overlap_bound)
         elif self.method == "newton":
             iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, newton=True)
@@ -330,7 +340,7 @@ class Stepper:
         else:
             iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
-                                        self.tangential)
+                                        self.tangential, dt=dt, bound=self.overlap_bound)
         hdot = cell.hdot
         rate_limited = bool(clip_cell_rate(hdot, cell.hdot_raw, cell.bound))
         # ---- report of the solved step

@@ -429,11 +429,7 @@ def prepare_mass_ratio_state(path: Path, count: int = 250, ratio: float = 1000.0
     return path
 
 
-MASS_RATIO_REST = ("solver limitation (finding 2): the impulse-based stopping rule leaves light grains with "
-                   "velocity errors ~ tol <P> / m_light; the packing creeps and keeps a noise speed")
-
-
-@hard_case("mass_ratio_1000", "mass ratio 1:1000: overlaps, p = target, energy; known: does not come to rest")
+@hard_case("mass_ratio_1000", "mass ratio 1:1000: comes to rest, overlaps, p = target, energy")
 def case_mass_ratio(size: str, root: Path) -> list[Check]:
     from cdsim.io.checkpoint import load_state
 
@@ -454,7 +450,8 @@ def case_mass_ratio(size: str, root: Path) -> list[Check]:
         figure(o.name, "exit code (3: stage 0 hit its time limit)", o.exit_code),
         check(o.name, "mass ratio heavy / light", float(m.max() / m.min()), ">= 1000 (random half light)",
               m.max() / m.min() >= 999),
-        end_check(o, 0, "equilibrium", known=MASS_RATIO_REST),
+        # (a known limitation until the overlap allowance became a bound of the solve: finding 2)
+        end_check(o, 0, "equilibrium"),
         figure(o.name, "KE per grain / equilibrium tolerance, last quarter of stage 0", float(ke_tail / ke_tol)),
         overlap_check(o, both, 1e-1, "whole run: the first impacts of the gas, unconverged"),
         overlap_check(o, both[100:], 2e-2, "after the first 100 steps"),

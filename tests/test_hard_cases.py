@@ -46,12 +46,13 @@ def test_hard_case_quick(name, tmp_path):
     assert checks and not unexpected, "\n" + H.table(unexpected)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "solver limitation (docs/hard-cases.md, 'mass ratio'): with a random half of the grains 1000x lighter the "
-    "stress-controlled packing keeps a noise speed ~1 % of sqrt(p/rho) (about tol <P> / m_light: the stopping "
-    "rule bounds impulse changes, not the velocity errors of light grains) and creeps; its kinetic energy stays "
-    "~100x above the equilibrium tolerance, so until.equilibrium is never met at solver.tolerance = 1e-4"))
 def test_mass_ratio_1000_comes_to_rest(tmp_path):
+    """A random half of the grains 1000x lighter, compressed by stress control (docs/hard-cases.md, 'mass ratio'):
+    the packing meets until.equilibrium at solver.tolerance = 1e-4. It did not before the overlap allowance became
+    a bound of the solve (an xfail until then): the stopping rule bounds impulse changes, which leaves light grains
+    velocity errors ~ tol <P> / m_light, a noise speed ~1 % of sqrt(p/rho) that kept the kinetic energy ~100x
+    above the equilibrium tolerance; the bound makes the solve sweep on until those errors no longer carry an
+    overlap past the allowance within the step."""
     from cdsim.config import load_case as load
     from cdsim.run import run_case
 

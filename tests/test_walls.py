@@ -432,11 +432,13 @@ def test_snapshots_and_profiles_of_a_plane_shear(tmp_path):
 def test_walls_are_never_crossed_in_a_long_shear(tmp_path):
     """Plane shear between rough walls to a wall strain gamma_w > 10 above the shear rate of the fastest shipped
     case (plane_shear_3d, 8.7 /s; plane_shear 8.2 /s): no grain centre ever beyond a wall (the run would stop:
-    wall_crossings), and the overlaps bounded by the allowance. The allowance is where the velocity pull-back
-    starts, not a hard bound: an overlap passes it by what the solver's tolerance leaves within one step and is
-    pulled back in the next. Measured here (flow
-    rule at 1e-2): 1.17 x the allowance at most during the shear (0.3 % of the steps above it), 2.6 x while
-    the gas of the compression hits the walls (docs/walls.md); the bound checked for the shear is 1.25 x."""
+    wall_crossings), and no overlap beyond the allowance. The allowance is a bound of every converged solve (it
+    sweeps on until no end-of-step overlap passes it; the pull-back aims at half of it): over the shear no step
+    passes it (measured: 0.79 x at most), and in the compression, where the gas hits the walls, only a step that
+    stopped at max_iterations may (measured: 1.25 x in one such step; before the bound, at the same allowance as
+    where the pull-back started: 1.17 x in the shear, 2.6 x in the compression, docs/walls.md)."""
+    from cdsim.io.checkpoint import load_state
+
     allowance = 3e-3
     ctl = {"xx": {"strain_rate": 0.0}}
     stages = [{"name": "compress", "until": {"steps": 600}, "control": ctl,
@@ -444,16 +446,19 @@ def test_walls_are_never_crossed_in_a_long_shear(tmp_path):
               {"name": "shear", "until": {"time": 1.3}, "control": ctl,
                "walls": {"top": {"normal": {"stress": 1.0e4}, "x": {"velocity": 0.25}}}}]
     d = rough_layer(90, [[0.016, 0.0], [0.0, 0.04]], stages, 4, output={"log_every": 1})
-    res = run_case(case_from_dict(d), tmp_path / "run")
+    case = case_from_dict(d)
+    res = run_case(case, tmp_path / "run")
     assert res.exit_code == 0, res.message
     log = pd.read_csv(tmp_path / "run" / "log.csv")
     sh = log[log.stage == "shear"]
     gamma = (sh.wall_top_displacement_x.iloc[-1] - sh.wall_top_displacement_x.iloc[0]) / sh.wall_gap.mean()
     assert gamma > 10.0
     assert gamma / 1.3 > 8.7   # the shear rate of the fastest shipped case, plane_shear_3d (0.26 m/s over 30 mm)
-    d_mean = 2.0e-3
-    assert sh.max_overlap.max() <= 1.25 * allowance * d_mean
-    assert log.max_overlap.max() <= 3.0 * allowance * d_mean
+    st, _ = load_state(tmp_path / "run" / "checkpoint.h5")
+    bound = allowance * 2.0 * float(st.radius.mean())   # the allowance is a fraction of the mean diameter
+    assert sh.max_overlap.max() <= bound
+    # a solve that stops before max_iterations has met the bound
+    assert log[log.iterations < case.solver.max_iterations].max_overlap.max() <= bound
 
 
 def test_energy_balance_with_moving_walls(tmp_path):

@@ -223,6 +223,11 @@ def apply_impulse(dim, C, k, dP, v, w, inv_m, inv_I, pw):
             w[i, a] -= ri * x
 
 
+#: the velocity pull-back starts at, and aims at, this fraction of the overlap allowance (the allowance itself is
+#: the bound a converged solve keeps every predicted end-of-step overlap within: sweep.solve, step.py)
+PULL_BACK_FRACTION = 0.5
+
+
 @jit
 def set_targets(dim, C, k, g, u, dt, overlap_tol, e_n, e_t):
     """C.target[k], C.pull[k] of a contact with gap g and left relative velocity u (d,) (module docstring: the
@@ -393,6 +398,28 @@ def scaled_residual(dim, n, C, mu, v, w, hdot):
     if mean_pn > 0.0:
         return rms / mean_pn
     return 0.0 if rms == 0.0 else np.inf
+
+
+@jit
+def overlap_excess(dim, n, C, v, w, hdot, dt, bound):
+    """How far the deepest end-of-step overlap of the n contacts passes the bound [m]: max over k of
+    -(|l + dt U| - r_i - r_j) - bound (<= 0: none does), the end gap of contact_report (the log's max_overlap).
+    It is never deeper than the predicted gap + dt u_n that the contact law constrains (set_targets): the distance
+    is convex in the relative displacement, and a flat wall's gap linear in it. Mutates nothing."""
+    d = len(dim)
+    u = np.empty(d)
+    U = np.empty(d)
+    worst = -np.inf
+    for k in range(n):
+        relative_velocity(dim, C, k, v, w, hdot, u, U)
+        sq = 0.0
+        for a in range(d):
+            e = C.branch[k, a] + dt * U[a]
+            sq += e * e
+        x = C.ri[k] + C.rj[k] - math.sqrt(sq) - bound
+        if x > worst:
+            worst = x
+    return worst
 
 
 @jit

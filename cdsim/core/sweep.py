@@ -38,7 +38,14 @@ from numba.extending import overload
 from cdsim.core import cellbody, jit, pjit
 from cdsim.core.bodies import axis_inv_mass, friction_of
 from cdsim.core.cellbody import CellBody
-from cdsim.core.contact import local_solve, normal_update, scaled_residual, sweep_reference, velocity_residual_rms
+from cdsim.core.contact import (
+    local_solve,
+    normal_update,
+    overlap_excess,
+    scaled_residual,
+    sweep_reference,
+    velocity_residual_rms,
+)
 
 
 @jit
@@ -262,6 +269,8 @@ RULE_QUAD, RULE_MAX, RULE_ERROR, RULE_RESIDUAL, RULE_FLOW = 0, 1, 2, 3, 4
 RULES = {"quad": RULE_QUAD, "max": RULE_MAX, "error": RULE_ERROR, "residual": RULE_RESIDUAL, "flow": RULE_FLOW}
 #: the residual rule checks after k sweeps every max(RESIDUAL_CHECK_MIN, k // RESIDUAL_CHECK_DIV) sweeps: a check
 #: (contact.scaled_residual) costs about 0.6 sweep, so checking costs under 8 % of the solve
+#: the overlap guard of a solve with a bound is tested again every max(1, it // GUARD_CHECK_DIV) sweeps
+GUARD_CHECK_DIV = 10
 RESIDUAL_CHECK_MIN = 8
 RESIDUAL_CHECK_DIV = 10
 #: error_estimate's fit window, as a fraction of the sweeps done, and its smallest length
@@ -384,7 +393,7 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
 
 @jit
 def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu, relax,
-          tangential, tol, min_it, max_it, rule):
+          tangential, tol, min_it, max_it, rule, dt=0.0, bound=np.inf):
     """Nonlinear Gauss-Seidel to convergence: mutates C.P, v, w, cell.hdot, cell.hdot_raw.
 
     The variant is chosen by the TYPES of three arguments, which numba resolves when it compiles solve (dead
@@ -405,9 +414,19 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     residual in velocity units, contact.velocity_residual_rms, on the same schedule; tol is then a speed). Stops
     after at least min_it sweeps when the rule's value < tol (flow: <= tol, so that a zero bound is met by a
     problem that is solved exactly).
+    bound: the overlap allowance [m] (inf: none). With a finite bound a solve that meets its rule stops only
+    once no end-of-step overlap passes it (contact.overlap_excess); otherwise it sweeps on, testing the bound
+    again every max(1, it // GUARD_CHECK_DIV) sweeps, up to max_it: a solve that stops before max_it has met
+    both. The pull-back of the contact law (set_targets) aims PULL_BACK_FRACTION of the bound deep, so a
+    solution that meets the rule leaves every contact room below it: the bound costs sweeps only where the
+    rule's tolerance leaves a contact that far off. `converged` is the rule's: a solve that met the rule but
+    not yet the bound at max_it counts as converged, its end-of-step overlap (the log's max_overlap) shows the
+    excess.
     Returns (iterations, converged, the rule's last value).
     """
     it = 0
+    guard_next = 0
+    rule_met = False
     crit = np.inf
     converged = False
     if n == 0:
@@ -449,9 +468,19 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
         else:
             crit = criterion(dsq, dmax, sum_pn, n_pos, rule == RULE_MAX)
         if it >= min_it and (crit < tol or rule == RULE_FLOW and crit <= tol):
+            if bound < np.inf:
+                rule_met = True
+                if it < guard_next:
+                    continue
+                if overlap_excess(dim, n, C, v, w, cell.hdot, dt, bound) > 0.0:
+                    guard_next = it + max(1, it // GUARD_CHECK_DIV)
+                    continue
             converged = True
             break
-    return it, converged, crit
+        rule_met = False
+    # a solve that met its rule but not the bound by max_it counts as converged (the rule is what `converged`
+    # means; its end-of-step overlap, the log's max_overlap, shows by how much it missed the bound)
+    return it, converged or rule_met, crit
 
 
 @jit
