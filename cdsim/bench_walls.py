@@ -31,10 +31,17 @@ CORE_D = 5.0
 WALL_STEP_D = 0.1
 
 WALL_SIZES = {
-    "quick": dict(n_column=120, n_effect=300, effect_seeds=(1,), n_ps=300, ps_I=(1e-3, 1e-2, 1e-1), ps_strain=2.0),
+    "quick": dict(n_column=120, n_effect=300, effect_seeds=(1,), n_ps=300, ps_I=(1e-3, 1e-2, 1e-1),
+                  ps_strain=(2.0, 2.0, 4.0)),
     "full": dict(n_column=600, n_effect=1500, effect_seeds=(1, 2, 3), n_ps=1200, ps_I=(1e-3, 1e-2, 1e-1),
-                 ps_strain=6.0),
+                 ps_strain=(6.0, 6.0, 12.0)),
 }
+#: the top wall is brought to its shear speed in stages of at most this speed increment [m/s], each for a wall
+#: travel of half a gap. Rigid rough walls set in motion at once dilate the layer impulsively: at I = 0.1 (a
+#: wall speed of 14 m/s over the 1200-disk layer) the first shear step threw the stress-controlled top wall up
+#: at 3.9 m/s, the layer became a gas (phi 0.34) and the wall left the box within gamma_w = 6. The I = 1e-2 speed
+#: (1.4 m/s) starts from rest without a ramp.
+WALL_RAMP_DV = 2.0
 
 
 def _walls_case(n, h, stages, seed, friction=0.5, kind="flat", gravity=None, dt=2e-4, snapshot_every=0,
@@ -166,6 +173,21 @@ def plot_wall_effect(out: Path, info: dict) -> None:
     plt.close(fig)
 
 
+def plane_shear_stages(V: float, t_shear: float, gap: float) -> list[dict]:
+    """The stages of a plane shear at P0: compression by the top wall to equilibrium, the top wall brought to the
+    speed V in steps of at most WALL_RAMP_DV (each for a wall travel of half the gap), the shear at V for
+    t_shear; the x period held at zero rate throughout."""
+    ctl = {"xx": {"strain_rate": 0.0}}
+    n_ramp = max(1, math.ceil(V / WALL_RAMP_DV))
+    ramp = [V * (j + 1) / n_ramp for j in range(n_ramp - 1)]
+    return [{"name": "compress", "until": {"equilibrium": True, "max_time": 2.0}, "control": ctl,
+             "walls": {"top": {"normal": {"stress": P0}}}},
+            *[{"name": f"ramp{j}", "until": {"time": 0.5 * gap / vj}, "control": ctl,
+               "walls": {"top": {"normal": {"stress": P0}, "x": {"velocity": vj}}}} for j, vj in enumerate(ramp)],
+            {"name": "shear", "until": {"time": t_shear}, "control": ctl,
+             "walls": {"top": {"normal": {"stress": P0}, "x": {"velocity": V}}}}]
+
+
 def case_walls_mu_of_inertial(work: Path, size: dict, periodic_points: list | None,
                               judge: bool = False) -> tuple[list[Check], dict]:
     """Plane shear between rough walls at p0, bidisperse disks with mu = 0.4 (the grains of the periodic
@@ -183,12 +205,9 @@ def case_walls_mu_of_inertial(work: Path, size: dict, periodic_points: list | No
         gap_est = height * 0.5 / 0.82
         rate = I / (dmean * math.sqrt(RHO / P0))
         V = rate * gap_est
-        t_shear = size["ps_strain"] / rate
-        ctl = {"xx": {"strain_rate": 0.0}}
-        stages = [{"name": "compress", "until": {"equilibrium": True, "max_time": 2.0}, "control": ctl,
-                   "walls": {"top": {"normal": {"stress": P0}}}},
-                  {"name": "shear", "until": {"time": t_shear}, "control": ctl,
-                   "walls": {"top": {"normal": {"stress": P0}, "x": {"velocity": V}}}}]
+        strain = size["ps_strain"][k]
+        t_shear = strain / rate
+        stages = plane_shear_stages(V, t_shear, gap_est)
         # the top wall may move at most WALL_STEP_D mean diameters per step (at I = 0.1 and a gap of ~40 <d> it
         # runs at 7 m/s: at dt = 2e-4 s that is 0.6 <d> per step, and the run stopped on a runaway grain)
         dt = min(2e-4, WALL_STEP_D * dmean / V)
@@ -197,22 +216,24 @@ def case_walls_mu_of_inertial(work: Path, size: dict, periodic_points: list | No
                         radius=BIDISPERSE, snapshot_every=snap, tol=1e-2, log_every=50, dt=dt)
         out = work / f"walls_muI_{k}"
         res, log = _run(d, out)
-        window = (0.5 * size["ps_strain"], size["ps_strain"])
-        prof = gap_profiles(out, window=window, bins_per_d=1)
+        # the second half of the wall strain the shear reached (a layer that dilates reaches less than planned)
+        prof = gap_profiles(out, window=None, bins_per_d=1)
         z = prof["z_over_d"]
         core = (z > CORE_D) & (z < prof["gap"] / prof["d_mean"] - CORE_D)
         # the core's mu per frame (its shear over its normal stress), for a standard error over the frames
         edges = np.array([CORE_D, prof["gap"] / prof["d_mean"] - CORE_D]) * prof["d_mean"]
         rf = RunFolder(out)
         per = []
-        for k in prof["frames"]:
-            sg = frame_profiles(rf.frame(k), edges, RHO)["sigma"][0]
+        for fk in prof["frames"]:
+            sg = frame_profiles(rf.frame(fk), edges, RHO)["sigma"][0]
             per.append(-0.5 * (sg[0, 1] + sg[1, 0]) / sg[1, 1])
         per = np.array(per)
         mu_core = float(per.mean())
         mu_err = float(per.std(ddof=1) / math.sqrt(per.size)) if per.size > 1 else math.inf
         I_core = float(np.nanmean(prof["inertial_number"][core])) if np.any(core) else float("nan")
+        phi_core = float(np.nanmean(prof["phi"][core])) if np.any(core) else float("nan")
         rows.append({"I_target": I, "V": V, "mu_core": mu_core, "mu_core_err": mu_err, "I_core": I_core,
+                     "phi_core": phi_core, "gamma_w": prof["window"][1], "gamma_planned": strain,
                      "exit_code": res.exit_code, "frames": len(prof["frames"]), "gap_d": prof["gap"] / prof["d_mean"]})
         slabs.append({"I": prof["inertial_number"][core].tolist(), "mu": prof["mu"][core].tolist()})
     checks = []
@@ -231,8 +252,9 @@ def case_walls_mu_of_inertial(work: Path, size: dict, periodic_points: list | No
                             f"periodic {ref:.3f} +- {ref_err:.3f}" if ref is not None else "periodic (run mu_of_I)",
                             low, high, "M", "periodic simple shear of the same grains (mu_of_I), at the same I",
                             (bool(low <= r["mu_core"] <= high) if judge else None) if ref is not None else None,
-                            f"N = {n}, rough walls, core > {CORE_D:g} <d> from the walls, {r['frames']} frames; "
-                            "band: 2 combined standard errors"))
+                            f"N = {n}, rough walls, core > {CORE_D:g} <d> from the walls, {r['frames']} frames over "
+                            f"gamma_w {0.5 * r['gamma_w']:.3g}-{r['gamma_w']:.3g} (planned {r['gamma_planned']:g}), "
+                            f"core phi {r['phi_core']:.3f}; band: 2 combined standard errors"))
     return checks, {"rows": rows, "slabs": slabs}
 
 

@@ -546,3 +546,23 @@ def test_imposed_wall_shear_stress_below_yield_is_carried(tmp_path):
     assert last.wall_bottom_shear_x == pytest.approx(-tau, abs=0.01 * sigma)
     assert last.wall_top_normal_stress == pytest.approx(sigma, rel=1e-2)
     assert abs(last.wall_top_displacement_x) > 0.0   # it crept before it stopped
+
+
+def test_plane_shear_bench_ramps_the_wall_to_speed():
+    """cdsim/bench_walls.py: the walls_mu_of_I plane shears bring the top wall to its speed in increments of at
+    most WALL_RAMP_DV (a rigid rough wall set in motion at 14 m/s at once threw the stress-controlled wall up
+    and the layer became a gas); each ramp stage travels half the gap; slow shears start at once, and every
+    stage keeps the wall's normal stress."""
+    from cdsim.bench_walls import P0, WALL_RAMP_DV, plane_shear_stages
+
+    gap = 0.17
+    slow = plane_shear_stages(1.39, 7.3, gap)
+    assert [s["name"] for s in slow] == ["compress", "shear"]
+    fast = plane_shear_stages(13.9, 0.15, gap)
+    speeds = [0.0] + [s["walls"]["top"]["x"]["velocity"] for s in fast[1:]]
+    assert speeds[-1] == 13.9 and len(fast) == 2 + 6
+    assert max(np.diff(speeds)) <= WALL_RAMP_DV + 1e-12 and min(np.diff(speeds)) > 0.0
+    for s, v in zip(fast[1:-1], speeds[1:-1], strict=True):
+        assert s["until"]["time"] * v == pytest.approx(0.5 * gap)
+    assert all(s["walls"]["top"]["normal"] == {"stress": P0} for s in fast)
+    case_from_dict(rough_layer(60, [[0.016, 0.0], [0.0, 0.04]], fast, 1))   # a valid case
