@@ -141,7 +141,7 @@ class Stepper:
         # the tolerance-induced overlap error per step grows with the tolerance: an allowance below it makes
         # the pull-back fire every step and keeps a packing at rest jittering (docs/accuracy.md)
         # (the flow rule's tolerance is a ratio of speeds, no impulse ratio: its auto allowance is the floor)
-        # The allowance is a bound: no predicted end-of-step overlap passes it once a solve has converged (the
+        # The allowance is a bound: no end-of-step overlap passes it once a solve stops before max_iterations (the
         # solve sweeps on until none does, sweep.solve's bound). The pull-back starts, and aims, at
         # PULL_BACK_FRACTION of it, so that every contact of a solution that meets the stopping rule keeps room
         # below the bound; the auto bound puts the pull-back where the earlier auto allowance was.

@@ -401,6 +401,17 @@ def scaled_residual(dim, n, C, mu, v, w, hdot):
 
 
 @jit
+def end_gap(d, C, k, dt, U):
+    """The exact end-of-step gap of contact k, |l + dt U| - r_i - r_j [m] (positions advance as l' = l + dt U, U
+    the relative centre velocity of relative_velocity)."""
+    sq = 0.0
+    for a in range(d):
+        e = C.branch[k, a] + dt * U[a]
+        sq += e * e
+    return math.sqrt(sq) - C.ri[k] - C.rj[k]
+
+
+@jit
 def overlap_excess(dim, n, C, v, w, hdot, dt, bound):
     """How far the deepest end-of-step overlap of the n contacts passes the bound [m]: max over k of
     -(|l + dt U| - r_i - r_j) - bound (<= 0: none does), the end gap of contact_report (the log's max_overlap).
@@ -412,11 +423,7 @@ def overlap_excess(dim, n, C, v, w, hdot, dt, bound):
     worst = -np.inf
     for k in range(n):
         relative_velocity(dim, C, k, v, w, hdot, u, U)
-        sq = 0.0
-        for a in range(d):
-            e = C.branch[k, a] + dt * U[a]
-            sq += e * e
-        x = C.ri[k] + C.rj[k] - math.sqrt(sq) - bound
+        x = -end_gap(d, C, k, dt, U) - bound
         if x > worst:
             worst = x
     return worst
@@ -522,11 +529,7 @@ def contact_report(dim, n, C, mu, v, w, hdot, dt, M):
         for a in range(d):
             for b in range(d):
                 M[a, b] += pw[a] * C.branch[k, b]
-        sq = 0.0
-        for a in range(d):
-            e = C.branch[k, a] + dt * U[a]
-            sq += e * e
-        ge = math.sqrt(sq) - C.ri[k] - C.rj[k]
+        ge = end_gap(d, C, k, dt, U)
         if ge < min_end_gap:
             min_end_gap = ge
     return res_sq, math.sqrt(res_max), sum_pn, n_pos, sum_pu, dfric, min_end_gap, n_slide, pull_work
