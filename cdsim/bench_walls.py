@@ -34,8 +34,10 @@ WALL_SIZES = {
     "quick": dict(n_column=120, n_effect=300, effect_seeds=(1,), n_ps=300, ps_I=(1e-3, 1e-2, 1e-1),
                   ps_strain=(2.0, 2.0, 4.0)),
     "full": dict(n_column=600, n_effect=1500, effect_seeds=(1, 2, 3), n_ps=1200, ps_I=(1e-3, 1e-2, 1e-1),
-                 ps_strain=(6.0, 6.0, 12.0)),
+                 ps_strain=(6.0, 20.0, 12.0)),
 }
+# (full size, I = 1e-2: over the second half of gamma_w = 6 the core's mu was 2.4 standard errors below the
+# periodic cell's, over the second half of 20 it agrees: docs/walls.md)
 #: the top wall is brought to its shear speed in stages of at most this speed increment [m/s], each for a wall
 #: travel of half a gap. Rigid rough walls set in motion at once dilate the layer impulsively: at I = 0.1 (a
 #: wall speed of 14 m/s over the 1200-disk layer) the first shear step threw the stress-controlled top wall up
