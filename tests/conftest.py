@@ -74,3 +74,15 @@ def make_packed3d(out, n=160, mu=0.3):
 @pytest.fixture(scope="session")
 def packed3d(tmp_path_factory):
     return make_packed3d(tmp_path_factory.mktemp("packed3d"))
+
+
+#: the slowest test files, slowest first (module fixtures and long physics checks): they are collected first, so
+#: that pytest-xdist's loadfile scheduler (pyproject.toml) starts them first instead of leaving one of them to run
+#: alone at the end while the other core idles
+SLOW_FILES = ("test_accuracy.py", "test_walls.py", "test_hard_cases.py", "test_cell_control3d.py",
+              "test_cell_control.py", "test_jit_scope.py", "test_stopping_rule.py", "test_batch_scripts.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))   # stable: a file's order is kept

@@ -269,10 +269,11 @@ RULE_QUAD, RULE_MAX, RULE_ERROR, RULE_RESIDUAL, RULE_FLOW = 0, 1, 2, 3, 4
 RULES = {"quad": RULE_QUAD, "max": RULE_MAX, "error": RULE_ERROR, "residual": RULE_RESIDUAL, "flow": RULE_FLOW}
 #: the residual rule checks after k sweeps every max(RESIDUAL_CHECK_MIN, k // RESIDUAL_CHECK_DIV) sweeps: a check
 #: (contact.scaled_residual) costs about 0.6 sweep, so checking costs under 8 % of the solve
-#: the overlap guard of a solve with a bound is tested again every max(1, it // GUARD_CHECK_DIV) sweeps
-GUARD_CHECK_DIV = 10
 RESIDUAL_CHECK_MIN = 8
 RESIDUAL_CHECK_DIV = 10
+#: a solve with an overlap bound that has met its rule but not the bound tests it again every
+#: max(1, it // GUARD_CHECK_DIV) sweeps
+GUARD_CHECK_DIV = 10
 #: error_estimate's fit window, as a fraction of the sweeps done, and its smallest length
 ERROR_WINDOW = 0.25
 ERROR_MIN_WINDOW = 4
