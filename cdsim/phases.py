@@ -83,8 +83,8 @@ def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, m
     the older use_max: False quad, True max). apgd_work: an APGDWork selects the accelerated projected gradient instead
     (solve_apgd: rule must be RULE_RESIDUAL; order, symmetric, blocks, kernel, relax unused); newton=True the
     semismooth Newton method (cdsim/newton.py, same conditions). bound (with dt): the overlap allowance [m] that
-    a converged Gauss-Seidel solve keeps every predicted end-of-step overlap within (sweep.solve; inf: none; the
-    APGD and Newton solves do not take one). Returns
+    a Gauss-Seidel solve stopping before max_it keeps every end-of-step overlap within (sweep.solve; inf: none;
+    the APGD and Newton solves do not take one). Returns
     (iterations, converged, the rule's last value).
 
     The variant reaches sweep.solve as argument TYPES (None or not: see there), so that numba compiles, and

@@ -138,25 +138,23 @@ class Stepper:
         self.margin = AUTO_MARGIN * rmean if det.margin == "auto" else float(det.margin)
         self.alert_fixed = None if det.alert == "auto" else float(det.alert)
         self.alert_floor = ALERT_FLOOR * rmean
-        # the tolerance-induced overlap error per step grows with the tolerance: an allowance below it makes
-        # the pull-back fire every step and keeps a packing at rest jittering (docs/accuracy.md)
-        # (the flow rule's tolerance is a ratio of speeds, no impulse ratio: its auto allowance is the floor)
         # The allowance is a bound: no end-of-step overlap passes it once a solve stops before max_iterations (the
         # solve sweeps on until none does, sweep.solve's bound). The pull-back starts, and aims, at
         # PULL_BACK_FRACTION of it, so that every contact of a solution that meets the stopping rule keeps room
-        # below the bound; the auto bound puts the pull-back where the earlier auto allowance was.
+        # below the bound. The auto pull-back level follows the tolerance (the overlap error per step grows with
+        # it, and a level below it fires the pull-back every step and keeps a packing at rest jittering:
+        # docs/accuracy.md); the flow rule's tolerance is a ratio of speeds, its auto level the floor 1e-4.
         auto = (1e-4 if self.flow_rule else max(1e-4, self.tol)) / PULL_BACK_FRACTION
         allowance = auto if sv.overlap_tolerance == "auto" else float(sv.overlap_tolerance)
         self.overlap_tol = PULL_BACK_FRACTION * allowance * 2.0 * rmean
-        # (0: overlaps are pulled back to contact, no room, no bound)
-        self.overlap_bound = allowance * 2.0 * rmean if allowance > 0.0 else np.inf
-        # the overlap deeper than the allowance is removed by the contact law's velocity target (velocity) or by
-        # the split-impulse position correction after the solve (position: the law only keeps overlaps from
-        # growing, an infinite allowance for the velocity target; cdsim/core/correction.py)
+        # the overlap deeper than the pull-back level is removed by the contact law's velocity target (velocity)
+        # or by the split-impulse position correction after the solve (position: the law only keeps overlaps from
+        # growing, an infinite level for the velocity target, and no bound on the solve; cdsim/core/correction.py).
+        # An allowance of 0 pulls overlaps back to contact and leaves no room for a bound.
         self.position_correction = sv.overlap_correction == "position"
         self.velocity_allowance = np.inf if self.position_correction else self.overlap_tol
-        if self.position_correction:
-            self.overlap_bound = np.inf  # the position correction removes overlaps after the solve
+        self.overlap_bound = (np.inf if self.position_correction or allowance == 0.0
+                              else allowance * 2.0 * rmean)
         self.corr_work = None
         self.v_pos = np.zeros_like(state.v) if self.position_correction else None
         self.detector = Detector(self.dim, state.n, threads=self.threads)

@@ -224,7 +224,7 @@ def apply_impulse(dim, C, k, dP, v, w, inv_m, inv_I, pw):
 
 
 #: the velocity pull-back starts at, and aims at, this fraction of the overlap allowance (the allowance itself is
-#: the bound a converged solve keeps every predicted end-of-step overlap within: sweep.solve, step.py)
+#: the bound a solve that stops before max_iterations keeps every end-of-step overlap within: sweep.solve, step.py)
 PULL_BACK_FRACTION = 0.5
 
 
