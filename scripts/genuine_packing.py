@@ -1,7 +1,8 @@
 """Genuine large packings (issue 13): a gas of N grains brought to a dense sheared state without tiling, then the
 solver measured on it at the default settings.
 
-    python scripts/genuine_packing.py --dim 2 --n 1000 10000 100000 [--out runs/genuine]
+    python scripts/genuine_packing.py --dim 2 --n 1000 10000 100000 [--out runs/genuine] [--threads 1 2]
+    python scripts/genuine_packing.py --dim 2 --n 100000 --reuse --threads 1 2   # measure prepared packings again
 
 Protocol (the scene of cdsim/bench_speed.py: radii uniform in [0.8, 1.2] mm, rho = 2600, mu = 0.5, dt = DT):
   1. the generator's gas (2D at phi 0.8, 3D at 0.4: seconds at 10^5);
@@ -11,7 +12,8 @@ Protocol (the scene of cdsim/bench_speed.py: radii uniform in [0.8, 1.2] mm, rho
   3. SHEAR steps of the benchmark's simple shear at constant sigma_yy = P0 (shear_at_constant_pressure), at
      the same loose tolerance;
   4. MEASURE steps more of that shear at the default solver settings (change rule, 1e-3): iterations per step,
-     seconds per step (one core), and their fitted exponents against N.
+     seconds per step (one core; with --threads 1 2 also on two threads, from the same state), and their fitted
+     exponents against N.
 Writes a table (Markdown) and a JSON next to it; the prepared states are kept (checkpoint files).
 """
 
@@ -43,17 +45,31 @@ def shear_at_constant_pressure(dim: int) -> dict:
     return stage
 
 
-def prepare_genuine(dim: int, n: int, friction: float, seed: int, out: Path, log=print):
+def state_name(dim: int, n: int, friction: float, seed: int) -> str:
+    """The file name of a prepared packing (in --out)."""
+    return f"genuine_{dim}d_N{n}_mu{friction:g}_s{seed}.h5"
+
+
+def genuine_case(dim: int, n: int, friction: float, seed: int, solver: dict):
+    """The case of the protocol: stage 0 the isotropic compression, stage 1 the shear at constant sigma_yy, with
+    the given solver table."""
     from cdsim import bench_speed as bs
     from cdsim.config import case_from_dict
+
+    d = bs.case_dict(n, friction, seed, [bs.iso_stage(dim), shear_at_constant_pressure(dim)], dim=dim)
+    d["solver"] = solver
+    return case_from_dict(d)
+
+
+def prepare_genuine(dim: int, n: int, friction: float, seed: int, out: Path, log=print, prep_max_it: int = 5000,
+                    prep_rule: str = "flow", prep_tol: float = PREP_TOLERANCE):
+    from cdsim import bench_speed as bs
     from cdsim.initial import initial_state
     from cdsim.io.checkpoint import save_state
     from cdsim.renumber import spatially_ordered
 
-    loose = {"criterion": "flow", "tolerance": PREP_TOLERANCE, "max_iterations": 5000}
-    d = bs.case_dict(n, friction, seed, [bs.iso_stage(dim), shear_at_constant_pressure(dim)], dim=dim)
-    d["solver"] = loose
-    case = case_from_dict(d)
+    case = genuine_case(dim, n, friction, seed, {"criterion": prep_rule, "tolerance": prep_tol,
+                                                 "max_iterations": prep_max_it})
     t0 = time.perf_counter()
     st = spatially_ordered(initial_state(case))
     t_gas = time.perf_counter() - t0
@@ -71,23 +87,27 @@ def prepare_genuine(dim: int, n: int, friction: float, seed: int, out: Path, log
         rep = stp.step(st)
         its.append(rep.iterations)
     t_shear = time.perf_counter() - t2
-    save_state(st, out / f"genuine_{dim}d_N{n}_mu{friction:g}_s{seed}.h5")
+    save_state(st, out / state_name(dim, n, friction, seed))
     info = {"gas_s": t_gas, "compress_s": t_comp, "shear_s": t_shear, "phi_compressed": phi_c,
-            "phi": stp.packing_fraction(st), "Z": rep.coordination, "prep_sweeps_mean": float(np.mean(its))}
+            "phi": stp.packing_fraction(st), "Z": rep.coordination, "prep_sweeps_mean": float(np.mean(its)),
+            "prep_capped": float(np.mean(np.asarray(its) >= prep_max_it))}
     log(f"  N={n}: gas {t_gas:.1f} s, {COMPRESS} compression steps {t_comp:.1f} s (phi {phi_c:.4f}), {SHEAR} shear "
         f"steps {t_shear:.1f} s (phi {info['phi']:.4f}, Z {rep.coordination:.2f}), {info['prep_sweeps_mean']:.0f} "
-        "sweeps per step")
+        f"sweeps per step ({info['prep_capped']:.0%} at the cap of {prep_max_it})")
     return case, st, info
 
 
-def measure_default(dim: int, n: int, friction: float, seed: int, st):
-    """MEASURE steps of the shear at the default solver settings, one core: (median s per step, median sweeps)."""
-    from cdsim import bench_speed as bs
-    from cdsim.config import case_from_dict
+def measure_default(dim: int, n: int, friction: float, seed: int, st, threads: int = 1):
+    """MEASURE steps of the shear at the default solver settings from a copy of st, on `threads` threads
+    (solver.threads: the strip-parallel sweep when 2): (median s per step (wall), median sweeps, fraction
+    converged, last residual)."""
+    import numba
 
-    d = bs.case_dict(n, friction, seed, [bs.iso_stage(dim), shear_at_constant_pressure(dim)], dim=dim)
-    d["solver"] = {"max_iterations": 5000}
-    case = case_from_dict(d)
+    from cdsim import bench_speed as bs
+
+    st = bs.clone(st)
+    numba.set_num_threads(threads)
+    case = genuine_case(dim, n, friction, seed, {"max_iterations": 5000, "threads": threads})
     stp = bs.make_stepper(case, st, 1)
     stp.step(st)   # compile / warm up
     times, its, conv = [], [], []
@@ -97,6 +117,7 @@ def measure_default(dim: int, n: int, friction: float, seed: int, st):
         times.append(time.perf_counter() - t)
         its.append(rep.iterations)
         conv.append(rep.converged)
+    numba.set_num_threads(1)
     return float(np.median(times)), float(np.median(its)), float(np.mean(conv)), rep.residual
 
 
@@ -107,6 +128,16 @@ def main(argv=None):
     ap.add_argument("--friction", type=float, default=0.5)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default="runs/genuine")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1],
+                    help="measure the default solver on each of these thread counts (e.g. 1 2)")
+    ap.add_argument("--prep-max-it", type=int, default=5000,
+                    help="sweep cap of the preparation's solves (3D frictional Gauss-Seidel stagnates near a "
+                         "residual of 1.5e-4 under stress control, docs/solver.md: at rest the flow bound is not "
+                         "reached and every step would run to the cap)")
+    ap.add_argument("--prep-rule", default="flow", help="stopping rule of the preparation (default flow)")
+    ap.add_argument("--prep-tol", type=float, default=PREP_TOLERANCE, help="its tolerance (default 0.1)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="measure the packings already prepared in --out (their state files and JSON) again")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -114,25 +145,45 @@ def main(argv=None):
 
     numba.set_num_threads(1)
     rows = []
+    old = {}
+    if a.reuse and (out / f"genuine_{a.dim}d.json").exists():
+        old = {r["n"]: r for r in json.loads((out / f"genuine_{a.dim}d.json").read_text())["rows"]}
     for n in a.n:
-        _, st, info = prepare_genuine(a.dim, n, a.friction, a.seed, out)
-        t, it, conv, res = measure_default(a.dim, n, a.friction, a.seed, st)
-        rows.append({"n": n, **info, "s_per_step": t, "sweeps": it, "converged": conv, "residual": res})
-        print(f"  N={n}: default solver {t:.3f} s per step, {it:.0f} sweeps (converged {conv:.0%})", flush=True)
+        path = out / state_name(a.dim, n, a.friction, a.seed)
+        if a.reuse:
+            from cdsim.io.checkpoint import load_state
+
+            st, _ = load_state(path)
+            info = {k: old.get(n, {}).get(k, math.nan) for k in ("gas_s", "compress_s", "shear_s", "phi_compressed",
+                                                                  "phi", "Z", "prep_sweeps_mean")}
+        else:
+            _, st, info = prepare_genuine(a.dim, n, a.friction, a.seed, out, prep_max_it=a.prep_max_it,
+                                          prep_rule=a.prep_rule, prep_tol=a.prep_tol)
+        row = {"n": n, **info}
+        for threads in a.threads:
+            t, it, conv, res = measure_default(a.dim, n, a.friction, a.seed, st, threads)
+            key = "" if threads == 1 else f"_{threads}threads"
+            row.update({"s_per_step" + key: t, "sweeps" + key: it, "converged" + key: conv, "residual" + key: res})
+            print(f"  N={n}: default solver on {threads} thread(s) {t:.3f} s per step, {it:.0f} sweeps (converged "
+                  f"{conv:.0%})", flush=True)
+        rows.append(row)
     fit = {}
     if len(rows) >= 2:
         x = np.log([r["n"] for r in rows])
         fit["sweeps_exponent"] = float(np.polyfit(x, np.log([r["sweeps"] for r in rows]), 1)[0])
         fit["time_exponent"] = float(np.polyfit(x, np.log([r["s_per_step"] for r in rows]), 1)[0])
-    lines = [f"Genuine packings, {a.dim}D, mu = {a.friction:g} (scripts/genuine_packing.py): preparation at the flow "
-             f"rule {PREP_TOLERANCE:g}, then {MEASURE} shear steps at the default solver, one core", "",
+    lines = [f"Genuine packings, {a.dim}D, mu = {a.friction:g} (scripts/genuine_packing.py): preparation at the "
+             f"{a.prep_rule} rule {a.prep_tol:g} (at most {a.prep_max_it} sweeps), then {MEASURE} shear steps at the "
+             "default solver (wall time)", "",
              "| N | gas s | compression s (steps) | shear s (steps) | prep sweeps/step | phi | Z | default: s/step | "
-             "sweeps/step | converged | residual |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "sweeps/step | converged | residual | s/step on 2 threads (sweeps) |", "|" + "---|" * 12]
     for r in rows:
+        two = (f"{r['s_per_step_2threads']:.3f} ({r['sweeps_2threads']:.0f})" if "s_per_step_2threads" in r
+               else "–")
         lines.append(f"| {r['n']} | {r['gas_s']:.1f} | {r['compress_s']:.1f} ({COMPRESS}) | "
                      f"{r['shear_s']:.1f} ({SHEAR}) | "
                      f"{r['prep_sweeps_mean']:.0f} | {r['phi']:.4f} | {r['Z']:.2f} | {r['s_per_step']:.3f} | "
-                     f"{r['sweeps']:.0f} | {r['converged']:.0%} | {r['residual']:.1e} |")
+                     f"{r['sweeps']:.0f} | {r['converged']:.0%} | {r['residual']:.1e} | {two} |")
     if fit:
         lines += ["", f"fitted exponents against N: sweeps {fit['sweeps_exponent']:.2f}, time per step "
                       f"{fit['time_exponent']:.2f}"]

@@ -20,6 +20,7 @@ components) and its max-norm form, the stress error max_kl |sigma_kl - sigma*_kl
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -36,6 +37,24 @@ from cdsim.core.sweep import RULES  # noqa: E402
 
 def problems(dim, n, mu, count, cache, tile_reps=None, n_shear=50):
     return bs.sheared_problems(dim, n, mu, count, cache, tile_reps=tile_reps, n_shear=n_shear)
+
+
+def genuine_problems(path, count):
+    """The problems of ``count`` steps (every other one) of the shear at constant sigma_yy continued from a state
+    of scripts/genuine_packing.py (a genuine, untiled packing): (dim, N, mu, problems, info)."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from genuine_packing import genuine_case
+
+    from cdsim.io.checkpoint import load_state
+
+    st, _ = load_state(path)
+    dim, n = st.dim, st.n
+    mu = float(re.search(r"_mu([0-9.eE+-]+?)_s\d+\.h5$", Path(path).name).group(1))
+    case = genuine_case(dim, n, mu, 1, {"max_iterations": 5000})
+    stp = bs.make_stepper(case, st, 1)
+    info = {"Z": math.nan, "phi": stp.packing_fraction(st)}
+    pbs = bs.capture_problems(case, st, 2 * count - 1, every=2)
+    return dim, n, mu, pbs, info
 
 
 def grouped(rows, fields, order):
@@ -57,10 +76,18 @@ def save_table(out, lines):
 
 
 def solve(pb, rule, tol, max_it):
+    """One solve of pb from its warm start: rule a Gauss-Seidel stopping rule (sweep.RULES), or "apgd" (APGD to
+    the residual tol: the reference of --ref-method apgd, frictionless problems)."""
     wk = bs.Work(pb)
     t0 = time.process_time()
-    it, conv, est = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
-                                 RULES[rule], 1.0, wk.mu != 0.0)
+    if rule == "apgd":
+        ws = phases.APGDWork(pb.dim, pb.n, pb.v0.shape[0])
+        it, conv, _ = phases.solve_apgd(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1,
+                                        max_it, ws)
+        est = math.nan
+    else:
+        it, conv, est = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
+                                     RULES[rule], 1.0, wk.mu != 0.0)
     t = time.process_time() - t0
     M = np.zeros((pb.dim, pb.dim))
     r = phases.contact_report(pb.n, wk.C, wk.mu, wk.v, wk.w, wk.cell.hdot, bs.DT, M)
@@ -79,6 +106,12 @@ def main(argv=None):
     ap.add_argument("--tol-error", type=float, nargs="+", default=[1e-1, 3e-2, 1e-2, 1e-3])
     ap.add_argument("--ref-tol", type=float, default=1e-7)
     ap.add_argument("--ref-max", type=int, default=400000)
+    ap.add_argument("--ref-method", choices=("error", "apgd"), default="error",
+                    help="the reference solve: the error rule at --ref-tol (default), or APGD to the residual "
+                         "--ref-tol (frictionless problems; far fewer iterations at 10^5)")
+    ap.add_argument("--state", type=Path, nargs="+", default=[],
+                    help="genuine packings of scripts/genuine_packing.py (instead of --dim/--n/--friction's "
+                         "prepared ones): the problems of the shear continued from each")
     ap.add_argument("--max-it", type=int, default=400000, help="sweep cap of the measured solves")
     ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "bench_cache")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "stopping_study")
@@ -89,32 +122,39 @@ def main(argv=None):
         write_table(a.out, json.loads((a.out / "rows.json").read_text()))
         return 0
     rows = []
-    for dim in a.dim:
-        for n in a.n:
-            for mu in a.friction:
-                pbs, info = problems(dim, n, mu, a.problems, a.cache)
-                print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}", flush=True)
-                for ip, pb in enumerate(pbs):
-                    ref, wref, Mref = solve(pb, "error", a.ref_tol, a.ref_max)
-                    Pref = wref.C.P
-                    nrm, mx = np.linalg.norm(Pref), np.abs(Pref).max()
-                    p_ref = np.trace(Mref) / dim
-                    print(f"  problem {ip}: {pb.n} contacts, reference {ref['sweeps']} sweeps, estimate "
-                          f"{ref['estimate']:.1e}, residual {ref['residual']:.1e} ({ref['cpu_s']:.1f} s)", flush=True)
-                    for rule, tols in (("quad", a.tol_quad), ("error", a.tol_error)):
-                        for tol in tols:
-                            r, wk, M = solve(pb, rule, tol, a.max_it)
-                            dP = wk.C.P - Pref
-                            r.update(dim=dim, N=n, mu=mu, problem=ip, contacts=pb.n, rule=rule, tol=tol,
-                                     err_l2=float(np.linalg.norm(dP) / nrm), err_max=float(np.abs(dP).max() / mx),
-                                     err_stress=float(np.abs(M - Mref).max() / p_ref),
-                                     ref_sweeps=ref["sweeps"], ref_estimate=ref["estimate"],
-                                     ref_residual=ref["residual"], Z=info["Z"], phi=info["phi"])
-                            rows.append(r)
-                            print(f"    {rule} {tol:.0e}: {r['sweeps']} sweeps {r['cpu_s']:.2f} s, impulse error "
-                                  f"{r['err_l2']:.1e} (max {r['err_max']:.1e}), stress {r['err_stress']:.1e}, "
-                                  f"estimate {r['estimate']:.1e}", flush=True)
-                (a.out / "rows.json").write_text(json.dumps(rows, indent=1))
+    scenes = ([(st_path, None, None, None) for st_path in a.state] if a.state else
+              [(None, dim, n, mu) for dim in a.dim for n in a.n for mu in a.friction])
+    for st_path, dim, n, mu in scenes:
+        if st_path is not None:
+            dim, n, mu, pbs, info = genuine_problems(st_path, a.problems)
+        else:
+            pbs, info = problems(dim, n, mu, a.problems, a.cache)
+        print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}", flush=True)
+        for ip, pb in enumerate(pbs):
+            ref, wref, Mref = solve(pb, a.ref_method, a.ref_tol, a.ref_max)
+            Pref = wref.C.P
+            if st_path is not None:   # the coordination of the reference solution (rattlers included in N)
+                info["Z"] = 2.0 * int(np.count_nonzero(Pref[:, 0] > 0.0)) / n
+            nrm, mx = np.linalg.norm(Pref), np.abs(Pref).max()
+            p_ref = np.trace(Mref) / dim
+            print(f"  problem {ip}: {pb.n} contacts, reference ({a.ref_method}) {ref['sweeps']} iterations, "
+                  f"estimate {ref['estimate']:.1e}, residual {ref['residual']:.1e} ({ref['cpu_s']:.1f} s)",
+                  flush=True)
+            for rule, tols in (("quad", a.tol_quad), ("error", a.tol_error)):
+                for tol in tols:
+                    r, wk, M = solve(pb, rule, tol, a.max_it)
+                    dP = wk.C.P - Pref
+                    r.update(dim=dim, N=n, mu=mu, problem=ip, contacts=pb.n, rule=rule, tol=tol,
+                             err_l2=float(np.linalg.norm(dP) / nrm), err_max=float(np.abs(dP).max() / mx),
+                             err_stress=float(np.abs(M - Mref).max() / p_ref),
+                             ref_sweeps=ref["sweeps"] if a.ref_method == "error" else math.inf,
+                             ref_estimate=ref["estimate"], ref_residual=ref["residual"], Z=info["Z"],
+                             phi=info["phi"], ref_method=a.ref_method, genuine=st_path is not None)
+                    rows.append(r)
+                    print(f"    {rule} {tol:.0e}: {r['sweeps']} sweeps {r['cpu_s']:.2f} s, impulse error "
+                          f"{r['err_l2']:.1e} (max {r['err_max']:.1e}), stress {r['err_stress']:.1e}, "
+                          f"estimate {r['estimate']:.1e}", flush=True)
+        (a.out / "rows.json").write_text(json.dumps(rows, indent=1))
     write_table(a.out, rows)
     return 0
 
@@ -125,18 +165,21 @@ def write_table(out, rows):
     lines = ["| d | mu | rule | tolerance | N | impulse error L2 | max | stress error / p | sweeps | CPU s | "
              "residual | reference |", "|" + "---|" * 12]
     for k, g in grouped(rows, ("dim", "N", "mu", "rule", "tol"), lambda k: (k[0], k[2], k[3], -k[4], k[1])):
-        med = medians(g, ("err_l2", "err_max", "err_stress", "sweeps", "cpu_s", "residual", "ref_estimate"))
+        med = medians(g, ("err_l2", "err_max", "err_stress", "sweeps", "cpu_s", "residual", "ref_estimate",
+                          "ref_residual"))
         unconv = sum(not r["converged"] for r in g)
+        reference = (f"APGD, residual {med['ref_residual']:.0e}" if g[0].get("ref_method") == "apgd"
+                     else f"est. {med['ref_estimate']:.0e}")
         if all(r["sweeps"] >= r["ref_sweeps"] for r in g):
             # the solve ran as long as the reference: no independent error to report
             lines.append(f"| {k[0]} | {k[2]:g} | {k[3]} | {k[4]:.0e} | {k[1]} | – | – | – | {med['sweeps']:.0f} "
-                         f"({unconv} capped, = reference) | {med['cpu_s']:.2f} | {med['residual']:.1e} | est. "
-                         f"{med['ref_estimate']:.0e} |")
+                         f"({unconv} capped, = reference) | {med['cpu_s']:.2f} | {med['residual']:.1e} | "
+                         f"{reference} |")
             continue
         lines.append(f"| {k[0]} | {k[2]:g} | {k[3]} | {k[4]:.0e} | {k[1]} | {med['err_l2']:.2e} | "
                      f"{med['err_max']:.2e} | {med['err_stress']:.2e} | {med['sweeps']:.0f}"
                      f"{' (' + str(unconv) + ' capped)' if unconv else ''} | {med['cpu_s']:.2f} | "
-                     f"{med['residual']:.1e} | est. {med['ref_estimate']:.0e} |")
+                     f"{med['residual']:.1e} | {reference} |")
     save_table(out, lines)
 
 

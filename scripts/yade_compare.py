@@ -314,7 +314,8 @@ def common_case(a, seed: int) -> dict:
     return {
         "simulation": {"dimension": 3, "seed": seed, "dt": a.cdsim_dt},
         "contact": {"friction": MU, "restitution_normal": a.en},
-        "solver": {"tolerance": a.cdsim_tol, "max_iterations": a.cdsim_max_iter, "threads": 1},
+        "solver": {"criterion": a.cdsim_criterion, "tolerance": a.cdsim_tol, "max_iterations": a.cdsim_max_iter,
+                   "threads": 1},
     }
 
 
@@ -511,7 +512,8 @@ def table(rows: list[dict], a) -> str:
             + ("sigma_xx = sigma_zz = P0 held by stress control" if a.lateral == "stress" else "h_xx, h_zz fixed")
             + f". One core each. YADE: FrictViscoMat, kn/(P0 <d>) = {a.kappa:g}, e_n = {a.en}, "
             f"dt = {a.dt_factor} PWaveTimeStep; time without the Python sampling. cdsim: dt = {a.cdsim_dt:g} s, "
-            f"tolerance {a.cdsim_tol:g}; time = timings.simulation_s (CPU: timings.simulation_cpu_s). CPU time is "
+            f"criterion {a.cdsim_criterion}, tolerance {a.cdsim_tol:g}; time = timings.simulation_s (CPU: "
+            "timings.simulation_cpu_s). CPU time is "
             "the process's own (YADE: time.process_time() of the shear stage, or the /proc monitor of "
             "cpu_monitor.tsv for earlier results); on a shared machine wall time also counts what other jobs take.")
     return "\n".join(lines) + "\n" + foot + "\n"
@@ -582,6 +584,7 @@ def parse(argv):
     ap.add_argument("--dt-factor", type=float, default=0.4, help="YADE dt / PWaveTimeStep")
     ap.add_argument("--cdsim-dt", type=float, default=1e-4, help="cdsim time step [s] (about 0.1 <d> sqrt(rho/P0))")
     ap.add_argument("--cdsim-tol", type=float, default=1e-3, help="cdsim solver.tolerance")
+    ap.add_argument("--cdsim-criterion", default="quad", help="cdsim solver.criterion (default quad)")
     ap.add_argument("--cdsim-max-iter", type=int, default=1000, help="cdsim solver.max_iterations")
     ap.add_argument("--nice", type=int, default=0, help="run both codes under nice -n NICE")
     ap.add_argument("--timeout", type=float, default=0, help="seconds per yade / cdsim process (0: none)")
