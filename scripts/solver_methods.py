@@ -29,7 +29,7 @@ from cdsim import newton, phases  # noqa: E402
 from cdsim.core.sweep import RULE_RESIDUAL  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "scripts"))
-from stopping_study import grouped, medians, problems, save_table  # noqa: E402
+from stopping_study import genuine_problems, grouped, medians, problems, save_table  # noqa: E402
 
 
 def run(pb, method, tol, max_it, ws, threads=2):
@@ -80,52 +80,60 @@ def main(argv=None):
                     "this many times per axis (e.g. --n 100000 --tile 2 5 1), sheared 10 steps")
     ap.add_argument("--newton-max", type=int, default=5000, help="largest contact count given to Newton (its "
                     "sparse factorisations grow faster than N)")
+    ap.add_argument("--state", type=Path, nargs="+", default=[],
+                    help="genuine packings of scripts/genuine_packing.py (instead of --dim/--n/--friction's "
+                         "prepared ones): the problems of the shear continued from each")
+    ap.add_argument("--ref-tol", type=float, default=1e-12, help="residual of the frictionless APGD reference")
     ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "bench_cache")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "solver_methods")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for dim in a.dim:
-        for n in a.n:
-            for mu in a.friction:
-                reps = tuple(a.tile[:dim]) if a.tile else None
-                pbs, info = problems(dim, n, mu, a.problems, a.cache, tile_reps=reps, n_shear=10 if reps else 50)
-                print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}", flush=True)
-                for ip, pb in enumerate(pbs):
-                    ws = phases.APGDWork(dim, pb.n, pb.v0.shape[0])
-                    ref = None
-                    newton_ok = mu == 0.0 and pb.n <= a.newton_max
-                    methods = ("nlgs", "apgd", "newton") if newton_ok else ("nlgs", "apgd")
-                    if a.threads:
-                        methods = ("nlgs", "nlgs2")   # serial against the block-parallel sweep, wall time
-                    if mu == 0.0:
-                        r, ref, _ = run(pb, "apgd", 1e-12, 200000, ws)
-                        print(f"  problem {ip}: {pb.n} contacts, reference (APGD) {r['iterations']} iterations, "
-                              f"residual {r['residual']:.1e}", flush=True)
-                    for tol in (a.targets if mu == 0.0 else a.targets_frictional):
-                        out = {}
-                        for method in methods:
-                            ws.lip[0] = 0.0
-                            r, P, M = run(pb, method, tol, a.max_it, ws)
-                            r.update(dim=dim, N=n, mu=mu, problem=ip, contacts=pb.n, method=method, target=tol)
-                            if ref is not None:
-                                r["err_l2"] = float(np.linalg.norm(P - ref) / np.linalg.norm(ref))
-                            out[method] = (r, P, M)
-                            rows.append(r)
-                        Mg = out["nlgs"][2]
-                        p = np.trace(Mg) / dim
-                        line = f"    residual {tol:.0e}:"
-                        for method in methods:
-                            r = out[method][0]
-                            r["stress_diff"] = float(np.abs(out[method][2] - Mg).max() / p)
-                            tk = "wall_s" if a.threads else "cpu_s"
-                            r["speedup"] = out["nlgs"][0][tk] / max(r[tk], 1e-9)
-                            line += (f" | {method} {r['iterations']} it {r['cpu_s']:.2f} s CPU {r['wall_s']:.2f} s wall"
-                                     f"{'' if r['converged'] else ' (capped)'} x{r['speedup']:.2f}"
-                                     + (f" err {r['err_l2']:.1e}" if ref is not None else "")
-                                     + f" dsigma {r['stress_diff']:.1e}")
-                        print(line, flush=True)
-                (a.out / "rows.json").write_text(json.dumps(rows, indent=1))
+    scenes = ([(st_path, None, None, None) for st_path in a.state] if a.state else
+              [(None, dim, n, mu) for dim in a.dim for n in a.n for mu in a.friction])
+    for st_path, dim, n, mu in scenes:
+        if st_path is not None:
+            dim, n, mu, pbs, info = genuine_problems(st_path, a.problems)
+        else:
+            reps = tuple(a.tile[:dim]) if a.tile else None
+            pbs, info = problems(dim, n, mu, a.problems, a.cache, tile_reps=reps,
+                                 n_shear=10 if reps else 50)
+        print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}", flush=True)
+        for ip, pb in enumerate(pbs):
+            ws = phases.APGDWork(dim, pb.n, pb.v0.shape[0])
+            ref = None
+            newton_ok = mu == 0.0 and pb.n <= a.newton_max
+            methods = ("nlgs", "apgd", "newton") if newton_ok else ("nlgs", "apgd")
+            if a.threads:
+                methods = ("nlgs", "nlgs2")   # serial against the block-parallel sweep, wall time
+            if mu == 0.0:
+                r, ref, _ = run(pb, "apgd", a.ref_tol, 200000, ws)
+                print(f"  problem {ip}: {pb.n} contacts, reference (APGD) {r['iterations']} iterations, "
+                      f"residual {r['residual']:.1e}", flush=True)
+            for tol in (a.targets if mu == 0.0 else a.targets_frictional):
+                out = {}
+                for method in methods:
+                    ws.lip[0] = 0.0
+                    r, P, M = run(pb, method, tol, a.max_it, ws)
+                    r.update(dim=dim, N=n, mu=mu, problem=ip, contacts=pb.n, method=method, target=tol)
+                    if ref is not None:
+                        r["err_l2"] = float(np.linalg.norm(P - ref) / np.linalg.norm(ref))
+                    out[method] = (r, P, M)
+                    rows.append(r)
+                Mg = out["nlgs"][2]
+                p = np.trace(Mg) / dim
+                line = f"    residual {tol:.0e}:"
+                for method in methods:
+                    r = out[method][0]
+                    r["stress_diff"] = float(np.abs(out[method][2] - Mg).max() / p)
+                    tk = "wall_s" if a.threads else "cpu_s"
+                    r["speedup"] = out["nlgs"][0][tk] / max(r[tk], 1e-9)
+                    line += (f" | {method} {r['iterations']} it {r['cpu_s']:.2f} s CPU {r['wall_s']:.2f} s wall"
+                             f"{'' if r['converged'] else ' (capped)'} x{r['speedup']:.2f}"
+                             + (f" err {r['err_l2']:.1e}" if ref is not None else "")
+                             + f" dsigma {r['stress_diff']:.1e}")
+                print(line, flush=True)
+        (a.out / "rows.json").write_text(json.dumps(rows, indent=1))
     write_table(a.out, rows)
     return 0
 

@@ -129,12 +129,14 @@ def main(argv=None):
             dim, n, mu, pbs, info = genuine_problems(st_path, a.problems)
         else:
             pbs, info = problems(dim, n, mu, a.problems, a.cache)
-        print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}", flush=True)
+        print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}"
+              + (f" (genuine packing {st_path})" if st_path is not None else ""), flush=True)
         for ip, pb in enumerate(pbs):
             ref, wref, Mref = solve(pb, a.ref_method, a.ref_tol, a.ref_max)
             Pref = wref.C.P
             if st_path is not None:   # the coordination of the reference solution (rattlers included in N)
                 info["Z"] = 2.0 * int(np.count_nonzero(Pref[:, 0] > 0.0)) / n
+                print(f"  problem {ip}: Z of the reference {info['Z']:.2f}", flush=True)
             nrm, mx = np.linalg.norm(Pref), np.abs(Pref).max()
             p_ref = np.trace(Mref) / dim
             print(f"  problem {ip}: {pb.n} contacts, reference ({a.ref_method}) {ref['sweeps']} iterations, "
