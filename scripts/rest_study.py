@@ -45,6 +45,9 @@ SETTINGS = {
     "flow1e-2-velocity": {"criterion": "flow", "tolerance": 1e-2, "overlap_correction": "velocity"},
     "flow1e-1-velocity": {"criterion": "flow", "tolerance": 1e-1, "overlap_correction": "velocity"},
     "flow1e-3-velocity": {"criterion": "flow", "tolerance": 1e-3, "overlap_correction": "velocity"},
+    # the flow rule with the change rule's auto allowance (2e-3): its overlap bound is what costs in a shear
+    "flow1e-1-allow2e-3": {"criterion": "flow", "tolerance": 1e-1, "overlap_tolerance": 2e-3,
+                           "overlap_correction": "velocity"},
 }
 
 
