@@ -29,7 +29,7 @@ from cdsim import newton, phases  # noqa: E402
 from cdsim.core.sweep import RULE_RESIDUAL  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "scripts"))
-from stopping_study import genuine_problems, grouped, medians, problems, save_table  # noqa: E402
+from stopping_study import grouped, medians, save_table, scene_problems  # noqa: E402
 
 
 def run(pb, method, tol, max_it, ws, threads=2):
@@ -89,16 +89,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
-    scenes = ([(st_path, None, None, None) for st_path in a.state] if a.state else
-              [(None, dim, n, mu) for dim in a.dim for n in a.n for mu in a.friction])
-    for st_path, dim, n, mu in scenes:
-        if st_path is not None:
-            dim, n, mu, pbs, info = genuine_problems(st_path, a.problems)
-        else:
-            reps = tuple(a.tile[:dim]) if a.tile else None
-            pbs, info = problems(dim, n, mu, a.problems, a.cache, tile_reps=reps,
-                                 n_shear=10 if reps else 50)
-        print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}", flush=True)
+    for _, dim, n, mu, pbs, _info in scene_problems(a, (lambda d: tuple(a.tile[:d])) if a.tile else None):
         for ip, pb in enumerate(pbs):
             ws = phases.APGDWork(dim, pb.n, pb.v0.shape[0])
             ref = None

@@ -57,6 +57,25 @@ def genuine_problems(path, count):
     return dim, n, mu, pbs, info
 
 
+def scene_problems(a, tile_reps=None):
+    """(state path or None, dim, N, mu, problems, info) for every scene of a command line: its --state files
+    (genuine packings) if any, else every --dim x --n x --friction of bench_speed's preparation (tile_reps(dim):
+    tiling of a smaller packing, as sheared_problems). Prints one line per scene."""
+    if a.state:
+        todo = [(path, None, None, None) for path in a.state]
+    else:
+        todo = [(None, dim, n, mu) for dim in a.dim for n in a.n for mu in a.friction]
+    for path, dim, n, mu in todo:
+        if path is not None:
+            dim, n, mu, pbs, info = genuine_problems(path, a.problems)
+        else:
+            reps = tile_reps(dim) if tile_reps else None
+            pbs, info = problems(dim, n, mu, a.problems, a.cache, tile_reps=reps, n_shear=10 if reps else 50)
+        print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}"
+              + (f" (genuine packing {path})" if path is not None else ""), flush=True)
+        yield path, dim, n, mu, pbs, info
+
+
 def grouped(rows, fields, order):
     """(key, rows) for every distinct tuple of the fields, keys sorted by order(key)."""
     keys = sorted({tuple(r[f] for f in fields) for r in rows}, key=order)
@@ -122,15 +141,7 @@ def main(argv=None):
         write_table(a.out, json.loads((a.out / "rows.json").read_text()))
         return 0
     rows = []
-    scenes = ([(st_path, None, None, None) for st_path in a.state] if a.state else
-              [(None, dim, n, mu) for dim in a.dim for n in a.n for mu in a.friction])
-    for st_path, dim, n, mu in scenes:
-        if st_path is not None:
-            dim, n, mu, pbs, info = genuine_problems(st_path, a.problems)
-        else:
-            pbs, info = problems(dim, n, mu, a.problems, a.cache)
-        print(f"d={dim} N={n} mu={mu:g}: Z={info['Z']:.2f} phi={info['phi']:.4f}"
-              + (f" (genuine packing {st_path})" if st_path is not None else ""), flush=True)
+    for st_path, dim, n, mu, pbs, info in scene_problems(a):
         for ip, pb in enumerate(pbs):
             ref, wref, Mref = solve(pb, a.ref_method, a.ref_tol, a.ref_max)
             Pref = wref.C.P
