@@ -129,7 +129,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default="runs/genuine")
     ap.add_argument("--threads", type=int, nargs="+", default=[1],
-                    help="measure the default solver on each of these thread counts (e.g. 1 2)")
+                    help="measure the default solver on these thread counts too (e.g. 2; one is always measured)")
     ap.add_argument("--prep-max-it", type=int, default=5000,
                     help="sweep cap of the preparation's solves (3D frictional Gauss-Seidel stagnates near a "
                          "residual of 1.5e-4 under stress control, docs/solver.md: at rest the flow bound is not "
@@ -160,7 +160,7 @@ def main(argv=None):
             _, st, info = prepare_genuine(a.dim, n, a.friction, a.seed, out, prep_max_it=a.prep_max_it,
                                           prep_rule=a.prep_rule, prep_tol=a.prep_tol)
         row = {"n": n, **info}
-        for threads in a.threads:
+        for threads in sorted({1, *a.threads}):   # one thread always: the table's and the fit's column
             t, it, conv, res = measure_default(a.dim, n, a.friction, a.seed, st, threads)
             key = "" if threads == 1 else f"_{threads}threads"
             row.update({"s_per_step" + key: t, "sweeps" + key: it, "converged" + key: conv, "residual" + key: res})
@@ -172,9 +172,10 @@ def main(argv=None):
         x = np.log([r["n"] for r in rows])
         fit["sweeps_exponent"] = float(np.polyfit(x, np.log([r["sweeps"] for r in rows]), 1)[0])
         fit["time_exponent"] = float(np.polyfit(x, np.log([r["s_per_step"] for r in rows]), 1)[0])
-    lines = [f"Genuine packings, {a.dim}D, mu = {a.friction:g} (scripts/genuine_packing.py): preparation at the "
-             f"{a.prep_rule} rule {a.prep_tol:g} (at most {a.prep_max_it} sweeps), then {MEASURE} shear steps at the "
-             "default solver (wall time)", "",
+    prep = ("packings prepared earlier in this folder (--reuse)" if a.reuse else
+            f"preparation at the {a.prep_rule} rule {a.prep_tol:g} (at most {a.prep_max_it} sweeps)")
+    lines = [f"Genuine packings, {a.dim}D, mu = {a.friction:g} (scripts/genuine_packing.py): {prep}, then {MEASURE} "
+             "shear steps at the default solver (wall time)", "",
              "| N | gas s | compression s (steps) | shear s (steps) | prep sweeps/step | phi | Z | default: s/step | "
              "sweeps/step | converged | residual | s/step on 2 threads (sweeps) |", "|" + "---|" * 12]
     for r in rows:
