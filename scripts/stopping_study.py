@@ -45,15 +45,18 @@ def genuine_problems(path, count):
     sys.path.insert(0, str(ROOT / "scripts"))
     from genuine_packing import genuine_case
 
-    from cdsim.io.checkpoint import load_state
+    from cdsim.io.checkpoint import NotAStateError, load_state
 
-    st, _ = load_state(path)
-    dim, n = st.dim, st.n
     m = re.search(r"_mu([0-9.eE+-]+?)_s\d+\.h5$", Path(path).name)
     if m is None:   # the friction is the case's, not the state's: genuine_packing.state_name carries it
         raise SystemExit(f"--state {path}: not a file name of scripts/genuine_packing.py (genuine_<d>d_N<n>_mu<mu>_s"
                          "<seed>.h5), so its friction is unknown")
     mu = float(m.group(1))
+    try:
+        st, _ = load_state(path)
+    except NotAStateError as e:
+        raise SystemExit(f"--state: {e}") from None
+    dim, n = st.dim, st.n
     case = genuine_case(dim, n, mu, 1, {"max_iterations": 5000})
     stp = bs.make_stepper(case, st, 1)
     info = {"Z": math.nan, "phi": stp.packing_fraction(st)}
