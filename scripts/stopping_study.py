@@ -29,6 +29,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))   # genuine_packing (--state)
 
 from cdsim import bench_speed as bs  # noqa: E402
 from cdsim import phases  # noqa: E402
@@ -42,7 +43,6 @@ def problems(dim, n, mu, count, cache, tile_reps=None, n_shear=50):
 def genuine_problems(path, count):
     """The problems of ``count`` steps (every other one) of the shear at constant sigma_yy continued from a state
     of scripts/genuine_packing.py (a genuine, untiled packing): (dim, N, mu, problems, info)."""
-    sys.path.insert(0, str(ROOT / "scripts"))
     from genuine_packing import genuine_case
 
     from cdsim.io.checkpoint import NotAStateError, load_state
