@@ -105,7 +105,7 @@ def make_stepper(case, st, stage: int = 0, backend=None):
     from cdsim.step import Stepper
 
     stp = Stepper(case, st) if backend is None else Stepper(case, st, backend=backend)
-    stp.set_stage(*stage_control(case, stage, st.radius, st.cell_mass))
+    stp.set_stage(*stage_control(case, stage, st.radius, st.cell_mass), solver=case.stage_solver(stage))
     return stp
 
 

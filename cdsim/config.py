@@ -238,7 +238,8 @@ class Solver(_Model):
     )
     criterion: Literal["quad", "max", "error", "residual", "flow"] | None = Field(
         None,
-        description="stopping rule (docs/solver.md); default quad for nlgs, residual for apgd and newton. quad: "
+        description="stopping rule (docs/solver.md); default quad for nlgs, residual for apgd and newton (apgd also "
+                    "takes flow). quad: "
                     "rms impulse change of a sweep / mean normal impulse; max: largest change / mean normal impulse; "
                     "error: "
                     "estimated relative impulse error ||P - P*|| / ||P||; residual: rms scaled natural-map "
@@ -269,10 +270,11 @@ class Solver(_Model):
     def _iters(self):
         if self.min_iterations > self.max_iterations:
             raise ValueError("min_iterations must be <= max_iterations")
-        if self.method != "nlgs" and self.criterion not in (None, "residual"):
-            raise ValueError(f"criterion {self.criterion!r}: method {self.method!r} stops on 'residual' only (its "
-                             "iterates are not Gauss-Seidel sweeps: their change is no measure of convergence; the "
-                             "flow rule's per-step bound is computed for the Gauss-Seidel solve only)")
+        allowed = {"nlgs": None, "apgd": (None, "residual", "flow"), "newton": (None, "residual")}[self.method]
+        if allowed is not None and self.criterion not in allowed:
+            stops = " or ".join(repr(c) for c in allowed[1:])
+            raise ValueError(f"criterion {self.criterion!r}: method {self.method!r} stops on {stops} only (its "
+                             "iterates are not Gauss-Seidel sweeps: their change is no measure of convergence)")
         if self.method != "nlgs" and self.threads > 1:
             raise ValueError(f"threads > 1: method {self.method!r} is serial (use threads = 1, or method 'nlgs')")
         return self
@@ -427,6 +429,29 @@ class Until(_Model):
         return {k[7:]: v for k, v in self.__dict__.items() if k.startswith("strain_") and v is not None}
 
 
+class StageSolver(_Model):
+    """stages.k.solver: the [solver] keys this stage sets for itself (each key not given is the case's [solver];
+    threads is the case's only). A compression that must come to rest can take a tight flow rule and the shear
+    after it the case's cheaper settings (docs/solver.md, "At rest")."""
+
+    tolerance: PositiveFloat | None = None
+    criterion: Literal["quad", "max", "error", "residual", "flow"] | None = None
+    method: Literal["nlgs", "apgd", "newton"] | None = None
+    max_iterations: Annotated[int, Field(ge=1)] | None = None
+    min_iterations: Annotated[int, Field(ge=1)] | None = None
+    relaxation: Annotated[float, Field(gt=0, lt=2)] | None = None
+    overlap_tolerance: Literal["auto"] | NonNegFloat | None = None
+    overlap_correction: Literal["velocity", "position"] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_threads(cls, data):
+        if isinstance(data, dict) and "threads" in data:
+            raise ValueError("threads is set once for the run, in [solver] (it sizes the neighbour detection and "
+                             "the strips of the parallel sweep): remove it here")
+        return data
+
+
 class Stage(_Model):
     """One [[stages]] entry: controls per component, an end condition, optional overrides."""
 
@@ -435,6 +460,7 @@ class Stage(_Model):
     until: Until
     control: dict[str, ControlValue]
     walls: StageWalls | None = None
+    solver: StageSolver | None = None
     snapshot_every: Annotated[int, Field(ge=0)] | None = None
     snapshot_every_strain: PositiveFloat | None = None
     log_every: Annotated[int, Field(ge=1)] | None = None
@@ -472,6 +498,18 @@ class Case(_Model):
             problems.append(("solver.method", f"'newton' solves frictionless scenes only (contact.friction = "
                              f"{self.contact.friction}; with friction its line search stalls on dense packings: "
                              "docs/solver.md); use 'nlgs'"))
+        for k, st in enumerate(self.stages):
+            if st.solver is None:
+                continue
+            try:
+                merged = _merged_solver(self.solver, st.solver)
+            except ValidationError as e:
+                problems += [(f"stages.{k}.solver" + (f".{key}" if key else ""), msg)
+                             for key, msg in _pydantic_problems(e)]
+                continue
+            if merged.method == "newton" and self.contact.friction != 0.0:
+                problems.append((f"stages.{k}.solver.method", "'newton' solves frictionless scenes only "
+                                 f"(contact.friction = {self.contact.friction}); use 'nlgs'"))
         if self.cell.packing_fraction is not None:
             lim = MAX_GENERATED_PACKING_FRACTION[dim]
             if self.cell.packing_fraction > lim:
@@ -528,6 +566,18 @@ class Case(_Model):
 
     def stage_name(self, k: int) -> str:
         return self.stages[k].name or f"stage{k}"
+
+    def stage_solver(self, k: int) -> Solver:
+        """The solver settings of stage k: the case's [solver], with the keys the stage's solver table sets."""
+        st = self.stages[k].solver
+        return self.solver if st is None else _merged_solver(self.solver, st)
+
+
+def _merged_solver(base: Solver, stage: StageSolver) -> Solver:
+    """base with the keys that stage sets replaced, validated as a [solver] table (raises ValidationError)."""
+    data = base.model_dump()
+    data.update(stage.model_dump(exclude_none=True))
+    return Solver.model_validate(data)
 
 
 def _check_stage_walls(st: Stage, where: str, dim: int, walls: bool) -> list[tuple[str, str]]:

@@ -164,7 +164,7 @@ def capture_next_step(case, st, stage: int):
     s2 = clone(st)
     cap = _Capture(every=1)
     stp = Stepper(case, s2, backend=cap)
-    stp.set_stage(*stage_control(case, stage, s2.radius, s2.cell_mass))
+    stp.set_stage(*stage_control(case, stage, s2.radius, s2.cell_mass), solver=case.stage_solver(stage))
     if stp.control.any_stress:
         names = ", ".join(stress_components(case, stage))
         raise ExportError(f"stage {stage} ('{case.stage_name(stage)}') has stress-controlled cell components "
@@ -291,7 +291,7 @@ def export_next_step(case, st, stage: int, path=None, source: str = "") -> Expor
     r = sol["P"].ravel().copy()
     u = contact_velocities(pb, sol["v"], sol["w"])
     C = pb.C
-    sv = case.solver
+    sv = case.stage_solver(stage)
     dt = float(case.stages[stage].dt or case.simulation.dt)
     meta = {
         "cdsim_version": __version__, "source": str(source), "stage": int(stage),

@@ -91,13 +91,16 @@ def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, m
     caches, only the sweeps this call runs: a 2D serial run never compiles the 3D, reference or parallel
     sweeps."""
     if apgd_work is not None or newton:
-        if int(rule) != sweep.RULE_RESIDUAL:
-            raise ValueError("the APGD and Newton solves stop on the residual rule only")
+        if newton and int(rule) != sweep.RULE_RESIDUAL:
+            raise ValueError("the Newton solve stops on the residual rule only")
+        if int(rule) not in (sweep.RULE_RESIDUAL, sweep.RULE_FLOW):
+            raise ValueError("the APGD solve stops on the residual or the flow rule only")
         if newton:
             from cdsim import newton as newton_solver
 
             return newton_solver.solve(n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it)
-        return solve_apgd(n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it, apgd_work)
+        return solve_apgd(n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it, apgd_work,
+                          velocity=int(rule) == sweep.RULE_FLOW)
     d = v.shape[1]
     if kernel is None or kernel == SWEEP_KERNEL[d]:
         reference = None
@@ -131,10 +134,10 @@ class APGDWork:
 
 
 def solve_apgd(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, max_it, ws: APGDWork | None = None,
-               s_every: int = 20):
-    """Accelerated projected gradient (cdsim/core/apgd.py) to a scaled natural-map residual < tol: mutates C.P, v,
-    w and the cell like solve. ws: an APGDWork (one per Stepper; a fresh one when None). Returns (iterations,
-    converged, residual)."""
+               s_every: int = 20, velocity: bool = False):
+    """Accelerated projected gradient (cdsim/core/apgd.py) to a scaled natural-map residual < tol (velocity: to
+    the flow rule's velocity residual < tol, a speed): mutates C.P, v, w and the cell like solve. ws: an APGDWork
+    (one per Stepper; a fresh one when None). Returns (iterations, converged, the measure)."""
     d = v.shape[1]
     if ws is None or not ws.fits(max(n, 1), v.shape[0]):
         ws = APGDWork(d, max(n, 1), v.shape[0])
@@ -142,7 +145,7 @@ def solve_apgd(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_
     scratch = CellBody(np.zeros((d, d)), np.zeros((d, d)), np.full((d, d), np.inf), cell.comps, cell.mask,
                        float(cell.inv_mh))
     return apgd.solve(contact.DIM[d], n, C, v, w, inv_m, inv_I, cell, scratch, float(mu), float(tol), int(min_it),
-                      int(max_it), ws.work, ws.dv, ws.dw, ws.lip, ws.sd, int(s_every))
+                      int(max_it), ws.work, ws.dv, ws.dw, ws.lip, ws.sd, int(s_every), bool(velocity))
 
 
 def contact_report(n, C: Contacts, mu, v, w, hdot, dt, M):

@@ -435,7 +435,9 @@ class Run:
         st = self.resume_state if resuming else st0
         from cdsim.warmup import warmup
 
-        self.jit_s = warmup(dim, int(case.solver.threads), case.solver.method)
+        # every method a stage uses (stages.k.solver.method), so that no stage compiles in its simulation time
+        methods = dict.fromkeys(case.stage_solver(k).method for k in range(len(case.stages)))
+        self.jit_s = sum(warmup(dim, int(case.solver.threads), m) for m in methods)
         self.t_sim = time.perf_counter()
         self.c_sim = time.process_time()
         self.stepper = Stepper(case, st)
@@ -470,7 +472,8 @@ class Run:
         for k in range(st.stage, len(case.stages)):
             stage = case.stages[k]
             control, dt = stage_control(case, k, st.radius, st.cell_mass)
-            self.stepper.set_stage(control, dt, WallControl.from_stage(stage, dim) if case.walls else None)
+            self.stepper.set_stage(control, dt, WallControl.from_stage(stage, dim) if case.walls else None,
+                                   solver=case.stage_solver(k))
             if st.stage != k or st.stage_step == 0:
                 st.stage = k
                 st.stage_step = 0

@@ -115,15 +115,7 @@ class Stepper:
         self.e_n = float(case.contact.restitution_normal)
         self.e_t = float(case.contact.restitution_tangential)
         sv = case.solver
-        self.tol = float(sv.tolerance)
-        self.min_it = int(sv.min_iterations)
-        self.max_it = int(sv.max_iterations)
-        self.rule = RULES[sv.stopping_rule]
-        self.flow_rule = sv.stopping_rule == "flow"
-        self.step_tolerance = self.tol   # the bound the last solve stopped on (flow: flow_bound's, a speed)
         self.d_mean = 2.0 * float(state.radius.mean())
-        self.method = sv.method
-        self.relax = float(sv.relaxation)
         # threads (solver.threads, docs/performance.md): > 1 selects the block-parallel sweep and detection;
         # the default is the serial forward sweep of the Verlet order
         self.threads = int(sv.threads)
@@ -138,25 +130,8 @@ class Stepper:
         self.margin = AUTO_MARGIN * rmean if det.margin == "auto" else float(det.margin)
         self.alert_fixed = None if det.alert == "auto" else float(det.alert)
         self.alert_floor = ALERT_FLOOR * rmean
-        # The allowance is a bound: no end-of-step overlap passes it once a solve stops before max_iterations (the
-        # solve sweeps on until none does, sweep.solve's bound). The pull-back starts, and aims, at
-        # PULL_BACK_FRACTION of it, so that every contact of a solution that meets the stopping rule keeps room
-        # below the bound. The auto pull-back level follows the tolerance (the overlap error per step grows with
-        # it, and a level below it fires the pull-back every step and keeps a packing at rest jittering:
-        # docs/accuracy.md); the flow rule's tolerance is a ratio of speeds, its auto level the floor 1e-4.
-        auto = (1e-4 if self.flow_rule else max(1e-4, self.tol)) / PULL_BACK_FRACTION
-        allowance = auto if sv.overlap_tolerance == "auto" else float(sv.overlap_tolerance)
-        self.overlap_tol = PULL_BACK_FRACTION * allowance * 2.0 * rmean
-        # the overlap deeper than the pull-back level is removed by the contact law's velocity target (velocity)
-        # or by the split-impulse position correction after the solve (position: the law only keeps overlaps from
-        # growing, an infinite level for the velocity target, and no bound on the solve; cdsim/core/correction.py).
-        # An allowance of 0 pulls overlaps back to contact and leaves no room for a bound.
-        self.position_correction = sv.overlap_correction == "position"
-        self.velocity_allowance = np.inf if self.position_correction else self.overlap_tol
-        self.overlap_bound = (np.inf if self.position_correction or allowance == 0.0
-                              else allowance * 2.0 * rmean)
-        self.corr_work = None
-        self.v_pos = np.zeros_like(state.v) if self.position_correction else None
+        self.v_shape = state.v.shape
+        self.configure_solver(sv)
         self.detector = Detector(self.dim, state.n, threads=self.threads)
         self.inv_mass = state.inv_mass
         self.inv_inertia = state.inv_inertia
@@ -211,12 +186,49 @@ class Stepper:
         if self.threads > 1 and self.perm.shape[0] < C.capacity:
             self.perm = np.zeros(C.capacity, np.int64)
 
-    def set_stage(self, control: CellControl, dt: float, walls: WallControl | None = None) -> None:
+    def configure_solver(self, sv) -> None:
+        """Take the stopping rule, tolerance, iteration limits, method and overlap settings of a [solver] table
+        (config.Solver: the case's, or a stage's merge, Case.stage_solver). solver.threads is the case's only:
+        it sizes the detector and the strip arrays."""
+        self.tol = float(sv.tolerance)
+        self.min_it = int(sv.min_iterations)
+        self.max_it = int(sv.max_iterations)
+        self.rule = RULES[sv.stopping_rule]
+        self.flow_rule = sv.stopping_rule == "flow"
+        self.step_tolerance = self.tol   # the bound the last solve stopped on (flow: flow_bound's, a speed)
+        self.method = sv.method
+        self.relax = float(sv.relaxation)
+        rmean = 0.5 * self.d_mean
+        # The allowance is a bound: no end-of-step overlap passes it once a solve stops before max_iterations (the
+        # solve sweeps on until none does, sweep.solve's bound). The pull-back starts, and aims, at
+        # PULL_BACK_FRACTION of it, so that every contact of a solution that meets the stopping rule keeps room
+        # below the bound. The auto pull-back level follows the tolerance (the overlap error per step grows with
+        # it, and a level below it fires the pull-back every step and keeps a packing at rest jittering:
+        # docs/accuracy.md); the flow rule's tolerance is a ratio of speeds, its auto level the floor 1e-4.
+        auto = (1e-4 if self.flow_rule else max(1e-4, self.tol)) / PULL_BACK_FRACTION
+        allowance = auto if sv.overlap_tolerance == "auto" else float(sv.overlap_tolerance)
+        self.overlap_tol = PULL_BACK_FRACTION * allowance * 2.0 * rmean
+        # the overlap deeper than the pull-back level is removed by the contact law's velocity target (velocity)
+        # or by the split-impulse position correction after the solve (position: the law only keeps overlaps from
+        # growing, an infinite level for the velocity target, and no bound on the solve; cdsim/core/correction.py).
+        # An allowance of 0 pulls overlaps back to contact and leaves no room for a bound.
+        self.position_correction = sv.overlap_correction == "position"
+        self.velocity_allowance = np.inf if self.position_correction else self.overlap_tol
+        self.overlap_bound = (np.inf if self.position_correction or allowance == 0.0
+                              else allowance * 2.0 * rmean)
+        self.corr_work = None
+        self.v_pos = np.zeros(self.v_shape) if self.position_correction else None
+
+    def set_stage(self, control: CellControl, dt: float, walls: WallControl | None = None, solver=None) -> None:
+        """Enter a stage: its cell control, time step, wall control and (solver: a config.Solver, the stage's
+        Case.stage_solver) its solver settings; without solver the settings stay as they are."""
         self.control = control
         self.dt = float(dt)
         self.wall_control = walls
         if self.walls_on and walls is None:
             raise ValueError("a case with walls needs the stage's WallControl")
+        if solver is not None:
+            self.configure_solver(solver)
 
     def volume(self, st: SimState) -> float:
         """The volume the stress and the packing fraction refer to: the cell's, or the layer between the walls."""

@@ -45,9 +45,13 @@ SETTINGS = {
     "flow1e-2-velocity": {"criterion": "flow", "tolerance": 1e-2, "overlap_correction": "velocity"},
     "flow1e-1-velocity": {"criterion": "flow", "tolerance": 1e-1, "overlap_correction": "velocity"},
     "flow1e-3-velocity": {"criterion": "flow", "tolerance": 1e-3, "overlap_correction": "velocity"},
+    "flow1e-4-velocity": {"criterion": "flow", "tolerance": 1e-4, "overlap_correction": "velocity"},
     # the flow rule with the change rule's auto allowance (2e-3): its overlap bound is what costs in a shear
     "flow1e-1-allow2e-3": {"criterion": "flow", "tolerance": 1e-1, "overlap_tolerance": 2e-3,
                            "overlap_correction": "velocity"},
+    # the flow rule on the accelerated projected gradient (cdsim/core/apgd.py; it takes no overlap bound)
+    "apgd-flow1e-1": {"method": "apgd", "criterion": "flow", "tolerance": 1e-1},
+    "apgd-flow1e-2": {"method": "apgd", "criterion": "flow", "tolerance": 1e-2},
 }
 
 

@@ -186,6 +186,17 @@ def test_bad_input_wrong_type(demo, override, key, rule):
     assert_bad_input(*cli("validate", demo, "--set", override), f"error: {key}: ", rule)
 
 
+def test_solver_method_takes_only_its_stopping_rules(demo):
+    # APGD stops on the residual or the flow rule (the flow bound is a speed, its measure the same velocity
+    # residual as Gauss-Seidel's); Newton on the residual rule only
+    code, out = cli("validate", demo, "--set", 'solver.method="apgd"', "--set", 'solver.criterion="flow"')
+    assert code == 0, out
+    assert_bad_input(*cli("validate", demo, "--set", 'solver.method="newton"', "--set", 'solver.criterion="flow"'),
+                     "error: solver: ", "method 'newton' stops on 'residual' only")
+    assert_bad_input(*cli("validate", demo, "--set", 'solver.method="apgd"', "--set", 'solver.criterion="quad"'),
+                     "error: solver: ", "method 'apgd' stops on 'residual' or 'flow' only")
+
+
 def test_bad_input_missing_required_keys(tmp_path):
     d = fault_case_dict()
     del d["simulation"]["dt"]

@@ -73,3 +73,58 @@ def test_init_templates_validate(tmp_path, scene):
     # never overwrites without --overwrite
     r = CliRunner().invoke(app, ["init", scene, "-o", str(tmp_path / "c.toml")])
     assert r.exit_code == 2
+
+
+def test_stage_solver_overrides_the_case_solver_for_its_stage_only(tmp_path):
+    # stages.k.solver sets [solver] keys for stage k alone: a case whose [solver] is the change rule and whose
+    # compression sets the flow rule runs bit for bit as the case whose [solver] is the flow rule and whose
+    # shear sets the change rule back (each stage solved with its own settings, whichever table names them);
+    # and differs from the run with the flow rule throughout (the shear really went back)
+    import os
+    import signal
+
+    from test_faults import assert_same_run, fault_case_dict, patched_stepper
+
+    from cdsim.run import resume_run
+
+    quad = {"criterion": "quad", "tolerance": 1e-4, "max_iterations": 300}
+    flow = {"criterion": "flow", "tolerance": 1e-2, "max_iterations": 300}
+
+    def variant(case_solver, stage_solvers):
+        d = fault_case_dict(solver=case_solver)
+        d["solver"] = dict(case_solver)
+        for st, sv in zip(d["stages"], stage_solvers, strict=True):
+            if sv is not None:
+                st["solver"] = sv
+        return d
+
+    a = variant(quad, [{"criterion": "flow", "tolerance": 1e-2}, None])
+    b = variant(flow, [None, {"criterion": "quad", "tolerance": 1e-4}])
+    for name, d in (("a", a), ("b", b), ("flow", variant(flow, [None, None]))):
+        assert run_case(case_from_dict(d), tmp_path / name).exit_code == 0
+    assert_same_run(tmp_path / "a", tmp_path / "b")
+    la = pd.read_csv(tmp_path / "a" / "log.csv")
+    lf = pd.read_csv(tmp_path / "flow" / "log.csv")
+    comp = la["stage_index"] == 0
+    assert la[comp]["iterations"].tolist() == lf[lf["stage_index"] == 0]["iterations"].tolist()
+    assert la[~comp]["iterations"].tolist() != lf[lf["stage_index"] == 1]["iterations"].tolist()
+    # a resume mid-shear takes the shear's settings again (the resolved case.toml keeps the stage tables)
+    with patched_stepper(lambda st, rep: os.kill(os.getpid(), signal.SIGINT), at_step=700):
+        assert run_case(case_from_dict(a), tmp_path / "r").exit_code == 130
+    assert resume_run(tmp_path / "r").exit_code == 0
+    assert_same_run(tmp_path / "r", tmp_path / "a")
+
+
+def test_stage_solver_bad_input_names_the_stage_key(tmp_path):
+    from test_faults import assert_bad_input, cli, fault_case_dict, write_case
+
+    d = fault_case_dict()
+    d["stages"][1]["solver"] = {"method": "apgd", "criterion": "quad"}
+    assert_bad_input(*cli("validate", write_case(tmp_path / "c.toml", d)), "error: stages.1.solver: ",
+                     "method 'apgd' stops on 'residual' or 'flow' only")
+    d["stages"][1]["solver"] = {"threads": 2}
+    assert_bad_input(*cli("validate", write_case(tmp_path / "c.toml", d)), "error: stages.1.solver: ",
+                     "threads is set once for the run")
+    d["stages"][1]["solver"] = {"tolerance": 0.0}
+    assert_bad_input(*cli("validate", write_case(tmp_path / "c.toml", d)), "error: stages.1.solver.tolerance: ",
+                     "greater than 0")

@@ -236,6 +236,36 @@ def test_residual_rule_and_apgd_reach_the_residual_they_claim(problems_cell, dim
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+def test_apgd_on_the_flow_rule_reaches_the_velocity_residual_it_claims(problems_cell, dim):
+    """APGD with solver.criterion = "flow" (velocity=True): it stops at the flow rule's measure, the rms
+    natural-map residual in velocity units, recomputed from the bodies by the Gauss-Seidel rule's own function
+    (contact.velocity_residual_rms), below the bound it was given; and a tighter bound is a better solution
+    (frictionless: closer to Gauss-Seidel converged to an error of 1e-10)."""
+    from cdsim.core.contact import DIM, velocity_residual_rms
+    from cdsim.core.sweep import RULE_FLOW
+
+    for mu in (0.0, 0.5):
+        for pb in problems_cell[dim, mu]:
+            w0 = bs.Work(pb)
+            start = velocity_residual_rms(DIM[dim], pb.n, w0.C, w0.mu, w0.v, w0.w, w0.cell.hdot)
+            errs = []
+            for frac in (1e-1, 1e-3):
+                bound = frac * start
+                wk = bs.Work(pb)
+                it, conv, meas = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, bound, 1,
+                                              100000, RULE_FLOW, apgd_work=phases.APGDWork(dim, pb.n, pb.v0.shape[0]))
+                assert conv and it > 1 and meas <= bound
+                again = velocity_residual_rms(DIM[dim], pb.n, wk.C, wk.mu, wk.v, wk.w, wk.cell.hdot)
+                assert again == pytest.approx(meas, rel=1e-9, abs=1e-9 * bound)
+                errs.append(wk.C.P[:, 0].copy())
+            if mu == 0.0:
+                _, conv_g, _, wg = gs_work(pb, 1e-10, RULE_ERROR)
+                p = wg.C.P[:, 0]
+                e1, e3 = (np.linalg.norm(e - p) / np.linalg.norm(p) for e in errs)
+                assert conv_g and e3 < e1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 def test_block_parallel_sweep_with_the_cell_reaches_the_serial_solution(problems_cell, dim):
     """Two threads with the sigma_yy-controlled cell in the sweep (each strip with its own copy of the cell,
     summed after the strips: sweep.sweep_blocks): frictionless, both converged to an estimated error of 1e-9,

@@ -26,8 +26,10 @@ application of W per iteration (plus one per backtracking step). The cell's rate
 ignored inside the iteration and applied when the result is put on the bodies.
 
 Stops when the scaled natural-map residual of the iterate (rms over the contacts / mean normal impulse, the
-log's residual column: contact.law_residual_sq) is below tol, checked at every iteration (it costs a pass over
-the contacts without body access, ~1/10 of an application of W).
+log's residual column: contact.law_residual_sq) is below tol, or (solver.criterion = "flow") when the same
+residual in velocity units (the flow rule's measure, contact.velocity_residual_rms) is below the step's flow
+bound, checked at every iteration (it costs a pass over the contacts without body access, ~1/10 of an
+application of W).
 """
 
 import math
@@ -35,7 +37,7 @@ import math
 import numpy as np
 
 from cdsim.core import cellbody, jit
-from cdsim.core.contact import apply_impulse, cone_projection, law_residual_sq, relative_velocity
+from cdsim.core.contact import apply_impulse, cone_projection, law_change, law_residual_sq, relative_velocity
 
 #: rows of the work array (6, cap, d)
 _GAM, _GNEW, _Y, _UG, _UY, _UN = range(6)
@@ -97,20 +99,31 @@ def _grad_step(dim, n, C, y, uy, sd, t, mu, gnew):
 
 
 @jit
-def _residual(dim, n, C, x, ux, mu):
-    """(rms scaled natural-map residual / mean normal impulse) of the iterate x with law velocities ux."""
+def _residual(dim, n, C, x, ux, mu, velocity):
+    """The stopping measure of the iterate x with law velocities ux: the rms scaled natural-map residual / mean
+    normal impulse (the log's residual, contact.scaled_residual), or with velocity the flow rule's measure, the
+    rms natural-map residual in velocity units (contact.velocity_residual_rms: each component of the law change
+    over its effective mass), both over the contacts that carry a normal impulse."""
     d = len(dim)
     res_sq = 0.0
     sum_pn = 0.0
     n_pos = 0
     for k in range(n):
-        res_sq += law_residual_sq(x[k, 0], x[k, 1], x[k, 2] if d == 3 else 0.0, ux[k, 0], ux[k, 1],
-                                  ux[k, 2] if d == 3 else 0.0, C.wn[k], C.wt[k], mu, d)
+        if velocity:
+            dn, d1, d2 = law_change(x[k, 0], x[k, 1], x[k, 2] if d == 3 else 0.0, ux[k, 0], ux[k, 1],
+                                    ux[k, 2] if d == 3 else 0.0, C.wn[k], C.wt[k], mu, d)
+            e = dn / C.wn[k]
+            res_sq += e * e + (d1 * d1 + d2 * d2) / (C.wt[k] * C.wt[k])
+        else:
+            res_sq += law_residual_sq(x[k, 0], x[k, 1], x[k, 2] if d == 3 else 0.0, ux[k, 0], ux[k, 1],
+                                      ux[k, 2] if d == 3 else 0.0, C.wn[k], C.wt[k], mu, d)
         if x[k, 0] > 0.0:
             sum_pn += x[k, 0]
             n_pos += 1
     if n_pos == 0:
-        return 0.0 if res_sq == 0.0 else np.inf
+        return (math.sqrt(res_sq / n) if velocity and n > 0 else (0.0 if res_sq == 0.0 else np.inf))
+    if velocity:
+        return math.sqrt(res_sq / n_pos)
     return math.sqrt(res_sq / n_pos) / (sum_pn / n_pos)
 
 
@@ -123,13 +136,14 @@ def _de_saxce(dim, n, u, mu, sd):
 
 
 @jit
-def solve(dim, n, C, v, w, inv_m, inv_I, cell, scratch, mu, tol, min_it, max_it, work, dv, dw, lip, sd, s_every):
+def solve(dim, n, C, v, w, inv_m, inv_I, cell, scratch, mu, tol, min_it, max_it, work, dv, dw, lip, sd, s_every,
+          velocity):
     """APGD to residual < tol (module docstring): mutates C.P, v, w, cell.hdot(_raw), work, dv, dw, scratch,
     lip[0] (the Lipschitz estimate: its start on entry, 0 meaning 1; its last value on exit), sd. C.P: the warm
     start on entry (already applied to v, w, cell), the solution on exit. work (6, >= n, d), dv (N, d),
     dw (N, 3), sd (>= n,): work space; scratch: a CellBody like cell with zeroed rates and an infinite bound;
-    s_every: iterations between updates of the De Saxce term. Returns (iterations, converged,
-    residual)."""
+    s_every: iterations between updates of the De Saxce term; velocity: stop on the flow rule's measure (tol a
+    speed [m/s], _residual) instead of the scaled residual. Returns (iterations, converged, the measure)."""
     d = len(dim)
     if n == 0:
         return 0, True, 0.0
@@ -152,7 +166,7 @@ def solve(dim, n, C, v, w, inv_m, inv_I, cell, scratch, mu, tol, min_it, max_it,
     theta = 1.0
     it = 0
     _de_saxce(dim, n, ug, mu, sd)
-    res = _residual(dim, n, C, gam, ug, mu)
+    res = _residual(dim, n, C, gam, ug, mu, velocity)
     converged = min_it <= 0 and res < tol
     while it < max_it and not converged:
         if mu != 0.0 and it > 0 and it % s_every == 0:
@@ -206,7 +220,7 @@ def solve(dim, n, C, v, w, inv_m, inv_I, cell, scratch, mu, tol, min_it, max_it,
                 ug[k, r] = un[k, r]
         theta = theta_new
         L *= 0.9
-        res = _residual(dim, n, C, gam, ug, mu)
+        res = _residual(dim, n, C, gam, ug, mu, velocity)
         if it >= min_it and res < tol:
             converged = True
     lip[0] = L
