@@ -94,11 +94,11 @@ def test_packing_at_rest_stays_at_rest(tmp_path):
     # the rest test: a packing (100 disks, mu = 0.3) compressed by stress control at dt = 0.2 t_i comes
     # to rest (the equilibrium rule), then 10^4 steps at dt = 0.5 t_i (t_i = <d> sqrt(rho / p)) keep every
     # logged kinetic energy below the equilibrium threshold and the packing fraction within 1e-4. The flow rule
-    # at 1e-3: over seven seeds the drift was 2-7e-5 and the kinetic energy at most 0.19 of the threshold; at
-    # 1e-2 one seed in four rearranged once (drift up to 5.9e-4). With the change rule at 1e-3 compressions
-    # of 1000 grains never reach equilibrium (docs/solver.md, "At rest": kinetic energy 5-100x the
-    # threshold); frictionless packings of 100 disks can stop at a marginally stable state that later
-    # collapses (docs/solver.md).
+    # at 1e-4: this scene passes on seven seeds of seven (scripts/rest_seeds.py, docs/solver.md "At rest": max
+    # drift 4-8e-5, kinetic energy at most 0.85 of the threshold); at 1e-3 on four (three drift by 1.4e-4 to
+    # 2.3e-3), at 1e-2 on five, at 0.1 on one, under the default change rule on none (kinetic energy 7-40x the
+    # threshold, drift 8e-3 to 2.3e-2). It was 1e-3 here until that seed study (the earlier claim of seven of
+    # seven at 1e-3 came from another protocol and older code).
     import pandas as pd
 
     from cdsim.config import case_from_dict
@@ -113,7 +113,7 @@ def test_packing_at_rest_stays_at_rest(tmp_path):
                       "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
         "contact": {"friction": 0.3},
         "cell": {"packing_fraction": 0.5},
-        "solver": {"criterion": "flow", "tolerance": 1e-3, "max_iterations": 5000},
+        "solver": {"criterion": "flow", "tolerance": 1e-4, "max_iterations": 5000},
         "output": {"log_every": 10, "snapshot_every": 0, "checkpoint_every": 0},
         "stages": [{"name": "compress", "until": {"equilibrium": True, "max_steps": 3000}, "control": ctl},
                    {"name": "hold", "dt": 0.5 * t_i, "until": {"steps": 10000}, "control": ctl}],
