@@ -52,6 +52,7 @@ SETTINGS = {
     # the flow rule on the accelerated projected gradient (cdsim/core/apgd.py; it takes no overlap bound)
     "apgd-flow1e-1": {"method": "apgd", "criterion": "flow", "tolerance": 1e-1},
     "apgd-flow1e-2": {"method": "apgd", "criterion": "flow", "tolerance": 1e-2},
+    "apgd-flow1e-4": {"method": "apgd", "criterion": "flow", "tolerance": 1e-4},
 }
 
 
