@@ -35,7 +35,8 @@ def warmup(dim: int = 2, threads: int = 1, method: str = "nlgs") -> float:
         "simulation": {"dimension": dim, "dt": 1e-3, "seed": 0},
         "particles": {"count": 3, "density": 1.0, "radius": {"distribution": "mono", "value": 0.1},
                       "velocity_rms": 0.5},
-        "contact": {"friction": 0.3, "restitution_normal": 0.5},
+        # newton solves frictionless scenes only (config: a case with friction is refused)
+        "contact": {"friction": 0.0 if method == "newton" else 0.3, "restitution_normal": 0.5},
         "cell": {"h": np.eye(dim).tolist()},
         "solver": {"threads": int(threads), "method": method},
         "stages": [{"until": {"steps": 3}, "control": stress}, {"until": {"steps": 3}, "control": strain}],

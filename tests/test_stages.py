@@ -128,3 +128,22 @@ def test_stage_solver_bad_input_names_the_stage_key(tmp_path):
     d["stages"][1]["solver"] = {"tolerance": 0.0}
     assert_bad_input(*cli("validate", write_case(tmp_path / "c.toml", d)), "error: stages.1.solver.tolerance: ",
                      "greater than 0")
+
+
+@pytest.mark.parametrize("method", ["apgd", "newton"])
+def test_every_method_runs_a_case_to_its_end(tmp_path, method):
+    # a whole run (warmup included: it once built a frictional warmup case that newton refuses, so every newton
+    # run stopped with an internal error) on a frictionless two-stage case; each logged converged step left a
+    # residual (the log's column, recomputed after the solve) below the residual rule's tolerance
+    from test_faults import fault_case_dict
+
+    d = fault_case_dict(contact={"friction": 0.0, "restitution_normal": 0.2},
+                        solver={"method": method, "tolerance": 1e-5, "max_iterations": 200})
+    d["solver"] = {"method": method, "tolerance": 1e-5, "max_iterations": 200}
+    d["stages"][1]["until"] = {"strain_xy": 0.05}
+    res = run_case(case_from_dict(d), tmp_path / "r")
+    assert res.exit_code == 0, res.message
+    log = pd.read_csv(tmp_path / "r" / "log.csv")
+    conv = log[log["converged"] & (log["n_contacts"] > 0)]
+    assert len(conv) > 0.9 * len(log[log["n_contacts"] > 0])
+    assert (conv["residual"] < 1e-5).all(), conv["residual"].max()
