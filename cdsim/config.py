@@ -619,13 +619,17 @@ def _check_walls(case) -> list[tuple[str, str]]:
             probs.append(("cell.h", "with [walls] the bounded (last) axis is not tilted: h entries "
                                     + ", ".join(f"[{r}][{c}]" for r, c in off) + " must be 0"))
     sv = case.solver
-    if sv.method != "nlgs":
-        probs.append(("solver.method", f"'{sv.method}' does not take walls yet: use 'nlgs'"))
     if sv.threads != 1:
         probs.append(("solver.threads", "the strip-parallel sweep does not take walls yet: use 1"))
-    if sv.overlap_correction != "velocity":
-        probs.append(("solver.overlap_correction", "the position correction does not take walls yet: use "
-                                                   "'velocity'"))
+    # the case's [solver] and every stage's own solver table (stages.k.solver)
+    tables = [("solver", sv)] + [(f"stages.{k}.solver", st.solver) for k, st in enumerate(case.stages)
+                                 if st.solver is not None]
+    for where, t in tables:
+        if t.method not in (None, "nlgs"):
+            probs.append((f"{where}.method", f"'{t.method}' does not take walls yet: use 'nlgs'"))
+        if t.overlap_correction not in (None, "velocity"):
+            probs.append((f"{where}.overlap_correction", "the position correction does not take walls yet: use "
+                                                         "'velocity'"))
     if case.particles.from_ is not None:
         probs.append(("particles.from", "a case with [walls] starts from a generated sample (a saved state "
                                         "holds no walls yet): give particles.count and cell.*"))

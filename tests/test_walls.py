@@ -283,6 +283,8 @@ def test_checkpoint_round_trip_with_walls_is_bitwise(tmp_path):
                                                                   xy={"strain_rate": 0.0})), "simulation.gravity"),
     (lambda d: d["cell"].update(h=[[0.012, 0.001], [0.0, 0.03]]), "cell.h"),
     (lambda d: d["solver"].update(method="apgd", criterion="residual"), "solver.method"),
+    (lambda d: d["stages"][0].update(solver={"method": "apgd", "criterion": "residual"}), "stages.0.solver.method"),
+    (lambda d: d["stages"][0].update(solver={"overlap_correction": "position"}), "stages.0.solver.overlap_correction"),
 ])
 def test_bad_wall_input_names_the_key(tmp_path, edit, key):
     d = {
