@@ -494,22 +494,21 @@ class Case(_Model):
                              "cell.packing_fraction"))
         if self.cell.h is not None:
             problems += _check_h(self.cell.h, dim)
-        if self.solver.method == "newton" and self.contact.friction != 0.0:
-            problems.append(("solver.method", f"'newton' solves frictionless scenes only (contact.friction = "
-                             f"{self.contact.friction}; with friction its line search stalls on dense packings: "
-                             "docs/solver.md); use 'nlgs'"))
+        # the case's [solver] and each stage's merge with its own table (stages.k.solver)
+        solvers = [("solver", self.solver)]
         for k, st in enumerate(self.stages):
             if st.solver is None:
                 continue
             try:
-                merged = _merged_solver(self.solver, st.solver)
+                solvers.append((f"stages.{k}.solver", _merged_solver(self.solver, st.solver)))
             except ValidationError as e:
                 problems += [(f"stages.{k}.solver" + (f".{key}" if key else ""), msg)
                              for key, msg in _pydantic_problems(e)]
-                continue
-            if merged.method == "newton" and self.contact.friction != 0.0:
-                problems.append((f"stages.{k}.solver.method", "'newton' solves frictionless scenes only "
-                                 f"(contact.friction = {self.contact.friction}); use 'nlgs'"))
+        for where, sv in solvers:
+            if sv.method == "newton" and self.contact.friction != 0.0:
+                problems.append((f"{where}.method", f"'newton' solves frictionless scenes only (contact.friction = "
+                                 f"{self.contact.friction}; with friction its line search stalls on dense packings: "
+                                 "docs/solver.md); use 'nlgs'"))
         if self.cell.packing_fraction is not None:
             lim = MAX_GENERATED_PACKING_FRACTION[dim]
             if self.cell.packing_fraction > lim:

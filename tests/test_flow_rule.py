@@ -99,25 +99,21 @@ def test_packing_at_rest_stays_at_rest(tmp_path):
     # 2.3e-3), at 1e-2 on five, at 0.1 on one, under the default change rule on none (kinetic energy 7-40x the
     # threshold, drift 8e-3 to 2.3e-2). It was 1e-3 here until that seed study (the earlier claim of seven of
     # seven at 1e-3 came from another protocol and older code).
+    import importlib.util
+    from pathlib import Path
+
     import pandas as pd
 
     from cdsim.config import case_from_dict
     from cdsim.run import run_case
 
-    p0, rho, d_mean = 1e4, 2600.0, 2e-3
-    t_i = d_mean * math.sqrt(rho / p0)
-    ctl = {"xx": {"stress": p0}, "yy": {"stress": p0}, "xy": {"stress": 0.0}}
-    case = case_from_dict({
-        "simulation": {"dimension": 2, "seed": 5, "dt": 0.2 * t_i},
-        "particles": {"count": 100, "density": rho,
-                      "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
-        "contact": {"friction": 0.3},
-        "cell": {"packing_fraction": 0.5},
-        "solver": {"criterion": "flow", "tolerance": 1e-4, "max_iterations": 5000},
-        "output": {"log_every": 10, "snapshot_every": 0, "checkpoint_every": 0},
-        "stages": [{"name": "compress", "until": {"equilibrium": True, "max_steps": 3000}, "control": ctl},
-                   {"name": "hold", "dt": 0.5 * t_i, "until": {"steps": 10000}, "control": ctl}],
-    })
+    # the scene is the one scripts/rest_seeds.py runs over seeds: one builder for both
+    path = Path(__file__).resolve().parents[1] / "scripts" / "rest_seeds.py"
+    spec = importlib.util.spec_from_file_location("rest_seeds", path)
+    rs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rs)
+    p0, d_mean = rs.P0, rs.D_MEAN
+    case = case_from_dict(rs.rest_test_case(5, {"criterion": "flow", "tolerance": 1e-4}))
     res = run_case(case, tmp_path / "run")
     assert res.exit_code == 0, res.message
     log = pd.read_csv(tmp_path / "run" / "log.csv")
