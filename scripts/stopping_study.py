@@ -128,8 +128,8 @@ def main(argv=None):
     ap.add_argument("--n", type=int, nargs="+", default=[1000, 10000])
     ap.add_argument("--friction", type=float, nargs="+", default=[0.0, 0.5])
     ap.add_argument("--problems", type=int, default=2)
-    ap.add_argument("--tol-quad", type=float, nargs="+", default=[1e-3, 1e-4, 1e-5])
-    ap.add_argument("--tol-error", type=float, nargs="+", default=[1e-1, 3e-2, 1e-2, 1e-3])
+    ap.add_argument("--tol-quad", type=float, nargs="*", default=[1e-3, 1e-4, 1e-5])
+    ap.add_argument("--tol-error", type=float, nargs="*", default=[1e-1, 3e-2, 1e-2, 1e-3])
     ap.add_argument("--ref-tol", type=float, default=1e-7)
     ap.add_argument("--ref-max", type=int, default=400000)
     ap.add_argument("--ref-method", choices=("error", "apgd"), default="error",

@@ -51,6 +51,14 @@ from cdsim.core.contact import (
 @jit
 def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
     """Disks: see the module docstring."""
+    return _sweep_2d_arrays(q0, q1, dq, perm, C.i, C.j, C.frame, C.ds, C.P, C.target, C.ri, C.rj, C.wn, C.wt, C.J,
+                            v, w, inv_m, inv_I, cell, mu, relax, tangential)
+
+
+@jit
+def _sweep_2d_arrays(q0, q1, dq, perm, ci, cj, F, ds, P, tg, cri, crj, cwn, cwt, J, v, w, inv_m, inv_I, cell, mu,
+                     relax, tangential):
+    """sweep_2d on the arrays of C it reads (why: _sweep_3d_arrays)."""
     dsq = 0.0
     dmax = 0.0
     sum_pn = 0.0
@@ -63,14 +71,10 @@ def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
     h00 = hd[0, 0]
     h01 = hd[0, 1]
     h11 = hd[1, 1]
-    F = C.frame
-    ds = C.ds
-    P = C.P
-    tg = C.target
     for q in range(q0, q1, dq):
         k = perm[q] if use_perm else q
-        i = C.i[k]
-        j = C.j[k]
+        i = ci[k]
+        j = cj[k]
         nx = F[k, 0, 0]
         ny = F[k, 0, 1]
         # t = z x n, as the narrow phase set it (contact.fresh_tangent): recomputed, not loaded
@@ -83,14 +87,14 @@ def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
         un = dvx * nx + dvy * ny
         pn0 = P[k, 0]
         if tangential:
-            ut = dvx * tx + dvy * ty - (C.ri[k] * w[i, 2] + C.rj[k] * w[j, 2])
+            ut = dvx * tx + dvy * ty - (cri[k] * w[i, 2] + crj[k] * w[j, 2])
             pt0 = P[k, 1]
-            pn, pt, _ = local_solve(pn0, pt0, 0.0, un, ut, 0.0, tg[k, 0], tg[k, 1], 0.0, C.wn[k], C.wt[k],
+            pn, pt, _ = local_solve(pn0, pt0, 0.0, un, ut, 0.0, tg[k, 0], tg[k, 1], 0.0, cwn[k], cwt[k],
                                     friction_of(mu, k), relax)
             P[k, 1] = pt
             dpt = pt - pt0
         else:
-            pn = normal_update(pn0, un, tg[k, 0], C.wn[k], relax)
+            pn = normal_update(pn0, un, tg[k, 0], cwn[k], relax)
             dpt = 0.0
         P[k, 0] = pn
         sum_pn += pn
@@ -111,10 +115,10 @@ def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
         v[i, 0] -= px * imi0
         v[i, 1] -= py * imi1
         if tangential:
-            w[j, 2] -= C.rj[k] * dpt * inv_I[j]
-            w[i, 2] -= C.ri[k] * dpt * inv_I[i]
+            w[j, 2] -= crj[k] * dpt * inv_I[j]
+            w[i, 2] -= cri[k] * dpt * inv_I[i]
         if cell_on:
-            cellbody.absorb(cell, C.J, k, px, py, 0.0)
+            cellbody.absorb(cell, J, k, px, py, 0.0)
             h00 = hd[0, 0]
             h01 = hd[0, 1]
             h11 = hd[1, 1]
@@ -124,6 +128,18 @@ def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
 @jit
 def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
     """Spheres: see the module docstring (frame rows n, t1, t2 = n x t1; contact.py for the kinematics)."""
+    return _sweep_3d_arrays(q0, q1, dq, perm, C.i, C.j, C.frame, C.ds, C.P, C.target, C.ri, C.rj, C.wn, C.wt, C.J,
+                            v, w, inv_m, inv_I, cell, mu, relax, tangential)
+
+
+@jit
+def _sweep_3d_arrays(q0, q1, dq, perm, ci, cj, F, ds, P, tg, cri, crj, cwn, cwt, J, v, w, inv_m, inv_I, cell, mu,
+                     relax, tangential):
+    """sweep_3d on the arrays of C it reads. Why a kernel on arrays: reading them through the Contacts tuple, the
+    3D sweep ran at half speed once the tuple had its 15th field (pull, which the sweep does not read: 155 against
+    75 ns per update on a captured 10^3-sphere problem, the same iterates bit for bit); numba passes the tuple
+    as one aggregate, and past some size LLVM no longer keeps its arrays' data pointers and strides out of the
+    loop."""
     dsq = 0.0
     dmax = 0.0
     sum_pn = 0.0
@@ -132,14 +148,10 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
     use_perm = perm.shape[0] > 0
     hd = cell.hdot
     h00, h01, h02, h11, h12, h22 = hd[0, 0], hd[0, 1], hd[0, 2], hd[1, 1], hd[1, 2], hd[2, 2]
-    F = C.frame
-    ds = C.ds
-    P = C.P
-    tg = C.target
     for q in range(q0, q1, dq):
         k = perm[q] if use_perm else q
-        i = C.i[k]
-        j = C.j[k]
+        i = ci[k]
+        j = cj[k]
         nx = F[k, 0, 0]
         ny = F[k, 0, 1]
         nz = F[k, 0, 2]
@@ -158,8 +170,8 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
             bx = F[k, 2, 0]
             by = F[k, 2, 1]
             bz = F[k, 2, 2]
-            ri = C.ri[k]
-            rj = C.rj[k]
+            ri = cri[k]
+            rj = crj[k]
             ox = ri * w[i, 0] + rj * w[j, 0]
             oy = ri * w[i, 1] + rj * w[j, 1]
             oz = ri * w[i, 2] + rj * w[j, 2]
@@ -167,14 +179,14 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
             ut2 = dvx * bx + dvy * by + dvz * bz + (ox * ax + oy * ay + oz * az)
             p10 = P[k, 1]
             p20 = P[k, 2]
-            pn, p1, p2 = local_solve(pn0, p10, p20, un, ut1, ut2, tg[k, 0], tg[k, 1], tg[k, 2], C.wn[k],
-                                     C.wt[k], friction_of(mu, k), relax)
+            pn, p1, p2 = local_solve(pn0, p10, p20, un, ut1, ut2, tg[k, 0], tg[k, 1], tg[k, 2], cwn[k],
+                                     cwt[k], friction_of(mu, k), relax)
             P[k, 1] = p1
             P[k, 2] = p2
             dp1 = p1 - p10
             dp2 = p2 - p20
         else:
-            pn = normal_update(pn0, un, tg[k, 0], C.wn[k], relax)
+            pn = normal_update(pn0, un, tg[k, 0], cwn[k], relax)
             ax = ay = az = bx = by = bz = 0.0
             ri = rj = 0.0
             dp1 = 0.0
@@ -215,7 +227,7 @@ def sweep_3d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangentia
             w[i, 1] -= fi * cy
             w[i, 2] -= fi * cz
         if cell_on:
-            cellbody.absorb(cell, C.J, k, px, py, pz)
+            cellbody.absorb(cell, J, k, px, py, pz)
             h00, h01, h02, h11, h12, h22 = hd[0, 0], hd[0, 1], hd[0, 2], hd[1, 1], hd[1, 2], hd[2, 2]
     return dsq, dmax, sum_pn, n_pos
 
@@ -335,6 +347,11 @@ def error_estimate(change, k, n, P):
     return k * c / ((beta - 1.0) * norm)
 
 
+#: spacing of the strips' cell copies in sweep_blocks, in d x d matrices: >= 128 bytes (two cache lines, so
+#: that the adjacent-line prefetcher does not couple them either)
+CELL_COPY_STRIDE = 5
+
+
 @pjit
 def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
     """One block-parallel sweep: the strip blocks of strip_blocks swept concurrently (prange), then the
@@ -354,14 +371,17 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
     # the strips' copies of the cell, only when it is a body of the sweep (no allocation per sweep otherwise)
     nc = nblocks if cell_on else 0
     raw0 = cell.hdot_raw.copy() if cell_on else cell.hdot_raw
-    hd_b = np.empty((nc, d, d))
-    raw_b = np.empty((nc, d, d))
+    # every contact of a strip writes its copy (cellbody.absorb): copies CELL_COPY_STRIDE matrices apart, so that
+    # no two strips' copies share a cache line (adjacent d x d copies would: 32 or 72 bytes each)
+    hd_b = np.empty((nc * CELL_COPY_STRIDE, d, d))
+    raw_b = np.empty((nc * CELL_COPY_STRIDE, d, d))
     for b in range(nc):
-        hd_b[b] = cell.hdot
-        raw_b[b] = raw0
+        hd_b[b * CELL_COPY_STRIDE] = cell.hdot
+        raw_b[b * CELL_COPY_STRIDE] = raw0
     for b in numba.prange(nblocks):
         if cell_on:
-            cb = CellBody(hd_b[b], raw_b[b], cell.bound, cell.comps, cell.mask, cell.inv_mh)
+            cb = CellBody(hd_b[b * CELL_COPY_STRIDE], raw_b[b * CELL_COPY_STRIDE], cell.bound, cell.comps, cell.mask,
+                          cell.inv_mh)
             r0, r1, r2, r3 = sweep_with(dim, reference, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I,
                                         cb, mu, relax, tangential)
         else:
@@ -376,7 +396,7 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
             for c in range(cell.comps.shape[0]):
                 a = cell.comps[c, 0]
                 e = cell.comps[c, 1]
-                cell.hdot_raw[a, e] += raw_b[b, a, e] - raw0[a, e]
+                cell.hdot_raw[a, e] += raw_b[b * CELL_COPY_STRIDE, a, e] - raw0[a, e]
         for c in range(cell.comps.shape[0]):
             a = cell.comps[c, 0]
             e = cell.comps[c, 1]
