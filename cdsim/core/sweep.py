@@ -51,14 +51,6 @@ from cdsim.core.contact import (
 @jit
 def sweep_2d(q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
     """Disks: see the module docstring."""
-    return _sweep_2d_arrays(q0, q1, dq, perm, C.i, C.j, C.frame, C.ds, C.P, C.target, C.ri, C.rj, C.wn, C.wt, C.J,
-                            v, w, inv_m, inv_I, cell, mu, relax, tangential)
-
-
-@jit
-def _sweep_2d_arrays(q0, q1, dq, perm, ci, cj, F, ds, P, tg, cri, crj, cwn, cwt, J, v, w, inv_m, inv_I, cell, mu,
-                     relax, tangential):
-    """sweep_2d on the arrays of C it reads (why: _sweep_3d_arrays)."""
     dsq = 0.0
     dmax = 0.0
     sum_pn = 0.0
@@ -71,10 +63,14 @@ def _sweep_2d_arrays(q0, q1, dq, perm, ci, cj, F, ds, P, tg, cri, crj, cwn, cwt,
     h00 = hd[0, 0]
     h01 = hd[0, 1]
     h11 = hd[1, 1]
+    F = C.frame
+    ds = C.ds
+    P = C.P
+    tg = C.target
     for q in range(q0, q1, dq):
         k = perm[q] if use_perm else q
-        i = ci[k]
-        j = cj[k]
+        i = C.i[k]
+        j = C.j[k]
         nx = F[k, 0, 0]
         ny = F[k, 0, 1]
         # t = z x n, as the narrow phase set it (contact.fresh_tangent): recomputed, not loaded
@@ -87,14 +83,14 @@ def _sweep_2d_arrays(q0, q1, dq, perm, ci, cj, F, ds, P, tg, cri, crj, cwn, cwt,
         un = dvx * nx + dvy * ny
         pn0 = P[k, 0]
         if tangential:
-            ut = dvx * tx + dvy * ty - (cri[k] * w[i, 2] + crj[k] * w[j, 2])
+            ut = dvx * tx + dvy * ty - (C.ri[k] * w[i, 2] + C.rj[k] * w[j, 2])
             pt0 = P[k, 1]
-            pn, pt, _ = local_solve(pn0, pt0, 0.0, un, ut, 0.0, tg[k, 0], tg[k, 1], 0.0, cwn[k], cwt[k],
+            pn, pt, _ = local_solve(pn0, pt0, 0.0, un, ut, 0.0, tg[k, 0], tg[k, 1], 0.0, C.wn[k], C.wt[k],
                                     friction_of(mu, k), relax)
             P[k, 1] = pt
             dpt = pt - pt0
         else:
-            pn = normal_update(pn0, un, tg[k, 0], cwn[k], relax)
+            pn = normal_update(pn0, un, tg[k, 0], C.wn[k], relax)
             dpt = 0.0
         P[k, 0] = pn
         sum_pn += pn
@@ -115,10 +111,10 @@ def _sweep_2d_arrays(q0, q1, dq, perm, ci, cj, F, ds, P, tg, cri, crj, cwn, cwt,
         v[i, 0] -= px * imi0
         v[i, 1] -= py * imi1
         if tangential:
-            w[j, 2] -= crj[k] * dpt * inv_I[j]
-            w[i, 2] -= cri[k] * dpt * inv_I[i]
+            w[j, 2] -= C.rj[k] * dpt * inv_I[j]
+            w[i, 2] -= C.ri[k] * dpt * inv_I[i]
         if cell_on:
-            cellbody.absorb(cell, J, k, px, py, 0.0)
+            cellbody.absorb(cell, C.J, k, px, py, 0.0)
             h00 = hd[0, 0]
             h01 = hd[0, 1]
             h11 = hd[1, 1]
@@ -139,7 +135,8 @@ def _sweep_3d_arrays(q0, q1, dq, perm, ci, cj, F, ds, P, tg, cri, crj, cwn, cwt,
     3D sweep ran at half speed once the tuple had its 15th field (pull, which the sweep does not read: 155 against
     75 ns per update on a captured 10^3-sphere problem, the same iterates bit for bit); numba passes the tuple
     as one aggregate, and past some size LLVM no longer keeps its arrays' data pointers and strides out of the
-    loop."""
+    loop. The 2D sweep was not slowed and reads the tuple as before (the same form on arrays measured 0-9 % slower
+    at 10^5 disks, within this VM's noise; not adopted)."""
     dsq = 0.0
     dmax = 0.0
     sum_pn = 0.0
