@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -121,6 +122,20 @@ def measure_default(dim: int, n: int, friction: float, seed: int, st, threads: i
     return float(np.median(times)), float(np.median(its)), float(np.mean(conv)), rep.residual
 
 
+def measure_in_fresh_process(path: Path, threads: int):
+    """measure_default on `threads` threads in a fresh process (scripts/step_time.py on the state file): measured
+    in this process after the one-thread run, the strip-parallel steps came out 1.8-3.6x slower than in a process
+    of their own (2D mu = 0.5, 10^5 disks: 37.2 against 10.4 s per step; 3D: 2.84 against 1.62), cause not
+    found. Returns what measure_default returns."""
+    import subprocess
+
+    out = subprocess.run([sys.executable, str(Path(__file__).with_name("step_time.py")), str(path), "--steps",
+                          str(MEASURE), "--threads", str(threads), "--json"], capture_output=True, text=True,
+                         check=True).stdout
+    r = json.loads(out.strip().splitlines()[-1])
+    return r["s_per_step"], r["sweeps"], r["converged"], r["residual"]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dim", type=int, default=2)
@@ -161,7 +176,10 @@ def main(argv=None):
                                           prep_rule=a.prep_rule, prep_tol=a.prep_tol)
         row = {"n": n, **info}
         for threads in sorted({1, *a.threads}):   # one thread always: the table's and the fit's column
-            t, it, conv, res = measure_default(a.dim, n, a.friction, a.seed, st, threads)
+            if threads == 1:
+                t, it, conv, res = measure_default(a.dim, n, a.friction, a.seed, st, threads)
+            else:
+                t, it, conv, res = measure_in_fresh_process(path, threads)
             key = "" if threads == 1 else f"_{threads}threads"
             row.update({"s_per_step" + key: t, "sweeps" + key: it, "converged" + key: conv, "residual" + key: res})
             print(f"  N={n}: default solver on {threads} thread(s) {t:.3f} s per step, {it:.0f} sweeps (converged "
