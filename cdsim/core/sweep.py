@@ -133,10 +133,10 @@ def _sweep_3d_arrays(q0, q1, dq, perm, ci, cj, F, ds, P, tg, cri, crj, cwn, cwt,
                      relax, tangential):
     """sweep_3d on the arrays of C it reads. Why a kernel on arrays: reading them through the Contacts tuple, the
     3D sweep ran at half speed once the tuple had its 15th field (pull, which the sweep does not read: 155 against
-    75 ns per update on a captured 10^3-sphere problem, the same iterates bit for bit); numba passes the tuple
-    as one aggregate, and past some size LLVM no longer keeps its arrays' data pointers and strides out of the
-    loop. The 2D sweep was not slowed and reads the tuple as before (the same form on arrays measured 0-9 % slower
-    at 10^5 disks, within this VM's noise; not adopted)."""
+    75 ns per update on a captured 10^3-sphere problem, the same iterates bit for bit); probably because numba
+    passes the tuple as one aggregate and past some size LLVM no longer keeps its arrays' data pointers and
+    strides out of the loop. The 2D sweep was not slowed and reads the tuple as before (the same form on arrays
+    measured 0-9 % slower at 10^5 disks, within this VM's noise; not adopted)."""
     dsq = 0.0
     dmax = 0.0
     sum_pn = 0.0
