@@ -98,35 +98,13 @@ def prepare_genuine(dim: int, n: int, friction: float, seed: int, out: Path, log
     return case, st, info
 
 
-def measure_default(dim: int, n: int, friction: float, seed: int, st, threads: int = 1):
-    """MEASURE steps of the shear at the default solver settings from a copy of st, on `threads` threads
-    (solver.threads: the strip-parallel sweep when 2): (median s per step (wall), median sweeps, fraction
-    converged, last residual)."""
-    import numba
-
-    from cdsim import bench_speed as bs
-
-    st = bs.clone(st)
-    numba.set_num_threads(threads)
-    case = genuine_case(dim, n, friction, seed, {"max_iterations": 5000, "threads": threads})
-    stp = bs.make_stepper(case, st, 1)
-    stp.step(st)   # compile / warm up
-    times, its, conv = [], [], []
-    for _ in range(MEASURE):
-        t = time.perf_counter()
-        rep = stp.step(st)
-        times.append(time.perf_counter() - t)
-        its.append(rep.iterations)
-        conv.append(rep.converged)
-    numba.set_num_threads(1)
-    return float(np.median(times)), float(np.median(its)), float(np.mean(conv)), rep.residual
-
-
 def measure_in_fresh_process(path: Path, threads: int):
-    """measure_default on `threads` threads in a fresh process (scripts/step_time.py on the state file): measured
-    in this process after the one-thread run, the strip-parallel steps came out 1.8-3.6x slower than in a process
-    of their own (2D mu = 0.5, 10^5 disks: 37.2 against 10.4 s per step; 3D: 2.84 against 1.62), cause not
-    found. Returns what measure_default returns."""
+    """MEASURE steps of the shear at the default solver settings from the state file, on `threads` threads
+    (solver.threads: the strip-parallel sweep when 2), in a process of their own (scripts/step_time.py): (median
+    s per step (wall), median sweeps, fraction converged, last residual). Why a fresh process: measured in this
+    one after preparing or loading, the steps came out slower, and the two-thread ones after the one-thread run
+    1.8-3.6x slower (2D mu = 0.5, 10^5 disks: 37.2 against 10.4 s per step; 3D mu = 0.5 10^5: 2.84 against 1.62;
+    one thread at 10^4 spheres: 0.184 against 0.146-0.150); cause not found."""
     import subprocess
 
     out = subprocess.run([sys.executable, str(Path(__file__).with_name("step_time.py")), str(path), "--steps",
@@ -176,10 +154,7 @@ def main(argv=None):
                                           prep_rule=a.prep_rule, prep_tol=a.prep_tol)
         row = {"n": n, **info}
         for threads in sorted({1, *a.threads}):   # one thread always: the table's and the fit's column
-            if threads == 1:
-                t, it, conv, res = measure_default(a.dim, n, a.friction, a.seed, st, threads)
-            else:
-                t, it, conv, res = measure_in_fresh_process(path, threads)
+            t, it, conv, res = measure_in_fresh_process(path, threads)
             key = "" if threads == 1 else f"_{threads}threads"
             row.update({"s_per_step" + key: t, "sweeps" + key: it, "converged" + key: conv, "residual" + key: res})
             print(f"  N={n}: default solver on {threads} thread(s) {t:.3f} s per step, {it:.0f} sweeps (converged "
