@@ -143,14 +143,11 @@ def main(argv=None):
         old = {r["n"]: r for r in json.loads((out / f"genuine_{a.dim}d.json").read_text())["rows"]}
     for n in a.n:
         path = out / state_name(a.dim, n, a.friction, a.seed)
-        if a.reuse:
-            from cdsim.io.checkpoint import load_state
-
-            st, _ = load_state(path)
+        if a.reuse:   # measured from the state file (measure_in_fresh_process): nothing to load here
             info = {k: old.get(n, {}).get(k, math.nan) for k in ("gas_s", "compress_s", "shear_s", "phi_compressed",
                                                                   "phi", "Z", "prep_sweeps_mean")}
         else:
-            _, st, info = prepare_genuine(a.dim, n, a.friction, a.seed, out, prep_max_it=a.prep_max_it,
+            _, _, info = prepare_genuine(a.dim, n, a.friction, a.seed, out, prep_max_it=a.prep_max_it,
                                           prep_rule=a.prep_rule, prep_tol=a.prep_tol)
         row = {"n": n, **info}
         for threads in sorted({1, *a.threads}):   # one thread always: the table's and the fit's column

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import copy
+import importlib.util
+import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -166,3 +169,18 @@ def assert_energy_closes(log, case, s0, rel=2e-3):
         assert diss >= 0
         err = abs(work - (dke + diss))
         assert err <= rel * (abs(work) + diss), (stage, work, dke, diss, err)
+
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def load_script(name: str):
+    """The module of scripts/<name>.py (the scripts are not a package), loaded once and registered in sys.modules
+    (so that its dataclasses and pickles resolve)."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import importlib.util
 import io
 import json
 import re
@@ -352,10 +351,9 @@ def test_cheap_command_runs(c, tiny_run, tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------------------------- rule 4: examples
 def _doc_examples():
-    spec = importlib.util.spec_from_file_location("doc_examples", REPO / "scripts" / "doc_examples.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from helpers import load_script
+
+    return load_script("doc_examples")
 
 
 def test_run_folder_examples_have_the_keys_and_columns_of_a_fresh_run(tiny_run):

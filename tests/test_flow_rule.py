@@ -99,19 +99,14 @@ def test_packing_at_rest_stays_at_rest(tmp_path):
     # 2.3e-3), at 1e-2 on five, at 0.1 on one, under the default change rule on none (kinetic energy 7-40x the
     # threshold, drift 8e-3 to 2.3e-2). It was 1e-3 here until that seed study (the earlier claim of seven of
     # seven at 1e-3 came from another protocol and older code).
-    import importlib.util
-    from pathlib import Path
-
     import pandas as pd
+    from helpers import load_script
 
     from cdsim.config import case_from_dict
     from cdsim.run import run_case
 
     # the scene is the one scripts/rest_seeds.py runs over seeds: one builder for both
-    path = Path(__file__).resolve().parents[1] / "scripts" / "rest_seeds.py"
-    spec = importlib.util.spec_from_file_location("rest_seeds", path)
-    rs = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rs)
+    rs = load_script("rest_seeds")
     p0, d_mean = rs.P0, rs.D_MEAN
     case = case_from_dict(rs.rest_test_case(5, {"criterion": "flow", "tolerance": 1e-4}))
     res = run_case(case, tmp_path / "run")

@@ -7,19 +7,16 @@ test fails with the table of the failed checks.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
+from helpers import load_script
 
 from cdsim.config import load_case
 from cdsim.initial import feasibility_problems
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("run_hard_cases", ROOT / "scripts" / "run_hard_cases.py")
-H = sys.modules.setdefault("run_hard_cases", importlib.util.module_from_spec(_spec))
-_spec.loader.exec_module(H)
+H = load_script("run_hard_cases")
 
 #: cases that cannot run to their checks at all (none: limitations are marked check by check, ``known``)
 XFAIL: dict[str, str] = {}

@@ -139,7 +139,6 @@ def test_every_method_runs_a_case_to_its_end(tmp_path, method):
 
     d = fault_case_dict(contact={"friction": 0.0, "restitution_normal": 0.2},
                         solver={"method": method, "tolerance": 1e-5, "max_iterations": 200})
-    d["solver"] = {"method": method, "tolerance": 1e-5, "max_iterations": 200}
     d["stages"][1]["until"] = {"strain_xy": 0.05}
     res = run_case(case_from_dict(d), tmp_path / "r")
     assert res.exit_code == 0, res.message

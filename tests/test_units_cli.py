@@ -4,7 +4,6 @@ option, flags shown as flags in --help, resume hints from `cdsim info`, summary.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import shutil
@@ -297,10 +296,9 @@ def test_all_commands_help_without_type_placeholders_for_flags():
 
 # ----------------------------------------------------------------------------- the render's force legend
 def _pv_render_module():
-    spec = importlib.util.spec_from_file_location("pv_render", ROOT / "scripts" / "pv_render.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from helpers import load_script
+
+    return load_script("pv_render")
 
 
 def test_force_legend_says_which_width_is_which_force():
