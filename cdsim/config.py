@@ -248,6 +248,11 @@ class Solver(_Model):
                     "threshold's speed)",
     )
     relaxation: Annotated[float, Field(gt=0, lt=2)] = Field(1.0, description="over-relaxation factor")
+    acceleration: Literal["none", "anderson"] = Field(
+        "none", description="nlgs only: anderson = Anderson acceleration of the sweeps (an extrapolation from the "
+                            "last 5 pairs of sweeps, projected on the cones, restarted when the change grows; "
+                            "cdsim/core/anderson.py, docs/solver.md); not with criterion error"
+    )
     threads: Annotated[int, Field(ge=1)] = Field(
         1, description="threads for detection and for the block-parallel sweep (Gauss-Seidel over strips of "
                        "grains; exact without a stress-controlled cell component, with one each strip sweeps with "
@@ -277,6 +282,13 @@ class Solver(_Model):
                              "iterates are not Gauss-Seidel sweeps: their change is no measure of convergence)")
         if self.method != "nlgs" and self.threads > 1:
             raise ValueError(f"threads > 1: method {self.method!r} is serial (use threads = 1, or method 'nlgs')")
+        if self.acceleration == "anderson":
+            if self.method != "nlgs":
+                raise ValueError(f"acceleration 'anderson' accelerates Gauss-Seidel sweeps: method {self.method!r} "
+                                 "has none (use method 'nlgs', or acceleration 'none')")
+            if self.stopping_rule == "error":
+                raise ValueError("acceleration 'anderson' with criterion 'error': the error estimate assumes the "
+                                 "decay of plain Gauss-Seidel sweeps (use quad, max, residual or flow)")
         return self
 
     @property
@@ -440,6 +452,7 @@ class StageSolver(_Model):
     max_iterations: Annotated[int, Field(ge=1)] | None = None
     min_iterations: Annotated[int, Field(ge=1)] | None = None
     relaxation: Annotated[float, Field(gt=0, lt=2)] | None = None
+    acceleration: Literal["none", "anderson"] | None = None
     overlap_tolerance: Literal["auto"] | NonNegFloat | None = None
     overlap_correction: Literal["velocity", "position"] | None = None
 

@@ -435,9 +435,11 @@ class Run:
         st = self.resume_state if resuming else st0
         from cdsim.warmup import warmup
 
-        # every method a stage uses (stages.k.solver.method), so that no stage compiles in its simulation time
-        methods = dict.fromkeys(case.stage_solver(k).method for k in range(len(case.stages)))
-        self.jit_s = sum(warmup(dim, int(case.solver.threads), m) for m in methods)
+        # every method (and acceleration) a stage uses (stages.k.solver), so that no stage compiles in its
+        # simulation time
+        methods = dict.fromkeys((case.stage_solver(k).method, case.stage_solver(k).acceleration)
+                                for k in range(len(case.stages)))
+        self.jit_s = sum(warmup(dim, int(case.solver.threads), m, a) for m, a in methods)
         self.t_sim = time.perf_counter()
         self.c_sim = time.process_time()
         self.stepper = Stepper(case, st)

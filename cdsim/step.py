@@ -26,6 +26,7 @@ from cdsim import phases as cpu_phases
 from cdsim.cell import integer_inverse, inverse, remap_matrix, volume
 from cdsim.config import Case
 from cdsim.control import CellControl
+from cdsim.core import anderson
 from cdsim.core.cellbody import clip_cell_rate
 from cdsim.core.contact import PULL_BACK_FRACTION
 from cdsim.core.sweep import RULES, strip_blocks
@@ -145,6 +146,7 @@ class Stepper:
         self.part = np.zeros((self.threads, 4))
         self.contacts = Contacts.allocate(self.dim, max(16, 3 * n), False)
         self.apgd_work = None   # cpu_phases.APGDWork, sized with the contact capacity (method apgd)
+        self.anderson_work = None   # anderson.AndersonWork, sized with the contact capacity (acceleration)
         self.control: CellControl | None = None
         self.dt = float(case.simulation.dt)
         # gravity (simulation.gravity, cases with walls only): a kick dt g of the free velocities
@@ -198,6 +200,7 @@ class Stepper:
         self.step_tolerance = self.tol   # the bound the last solve stopped on (flow: flow_bound's, a speed)
         self.method = sv.method
         self.relax = float(sv.relaxation)
+        self.accelerate = sv.acceleration == "anderson"
         rmean = 0.5 * self.d_mean
         # The allowance is a bound: no end-of-step overlap passes it once a solve stops before max_iterations (the
         # solve sweeps on until none does, sweep.solve's bound). The pull-back starts, and aims, at
@@ -218,6 +221,15 @@ class Stepper:
                               else allowance * 2.0 * rmean)
         self.corr_work = None
         self.v_pos = np.zeros(self.v_shape) if self.position_correction else None
+
+    def _anderson(self, C: Contacts):
+        """The Anderson work space for this step's solve (solver.acceleration = "anderson"), None without."""
+        if not self.accelerate:
+            return None
+        nc = self.dim if self.tangential else 1
+        if not anderson.fits(self.anderson_work, C.capacity, nc):
+            self.anderson_work = anderson.anderson_work(C.capacity, nc)
+        return self.anderson_work
 
     def set_stage(self, control: CellControl, dt: float, walls: WallControl | None = None, solver=None) -> None:
         """Enter a stage: its cell control, time step, wall control and (solver: a config.Solver, the stage's
@@ -338,7 +350,7 @@ class Stepper:
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential, order=self.perm[:n_act],
                                         blocks=(self.bstart, self.threads, self.part), dt=dt,
-                                        bound=self.overlap_bound)
+                                        bound=self.overlap_bound, anderson_work=self._anderson(C))
         elif self.method == "newton":
             iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, newton=True)
@@ -350,7 +362,8 @@ class Stepper:
         else:
             iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
-                                        self.tangential, dt=dt, bound=self.overlap_bound)
+                                        self.tangential, dt=dt, bound=self.overlap_bound,
+                                        anderson_work=self._anderson(C))
         hdot = cell.hdot
         rate_limited = bool(clip_cell_rate(hdot, cell.hdot_raw, cell.bound))
         # ---- report of the solved step

@@ -16,12 +16,13 @@ import time
 import numpy as np
 
 
-def warmup(dim: int = 2, threads: int = 1, method: str = "nlgs") -> float:
+def warmup(dim: int = 2, threads: int = 1, method: str = "nlgs", acceleration: str = "none") -> float:
     """Run a few steps of a 3-grain case (disks or spheres) with stress and with strain control. Returns
     seconds spent. threads: the run's solver.threads; > 1 also compiles the parallel paths the Stepper then
     takes (strip ordering and the block-parallel sweep under strain control, the parallel 2D detection), 1
     (the default) only the serial ones. method: the run's solver.method (apgd compiles cdsim/core/apgd.py,
-    and no Gauss-Seidel solve)."""
+    and no Gauss-Seidel solve). acceleration: the run's solver.acceleration (anderson compiles the Gauss-Seidel
+    solve's signature with cdsim/core/anderson.py)."""
     t0 = time.perf_counter()
     from cdsim.config import COMPONENTS, case_from_dict
     from cdsim.control import CellControl
@@ -38,7 +39,7 @@ def warmup(dim: int = 2, threads: int = 1, method: str = "nlgs") -> float:
         # newton solves frictionless scenes only (config: a case with friction is refused)
         "contact": {"friction": 0.0 if method == "newton" else 0.3, "restitution_normal": 0.5},
         "cell": {"h": np.eye(dim).tolist()},
-        "solver": {"threads": int(threads), "method": method},
+        "solver": {"threads": int(threads), "method": method, "acceleration": acceleration},
         "stages": [{"until": {"steps": 3}, "control": stress}, {"until": {"steps": 3}, "control": strain}],
     }
     case = case_from_dict(base)

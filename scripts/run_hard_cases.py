@@ -189,6 +189,9 @@ class Outcome:
 
 #: --recheck: evaluate the checks on the run folders of an earlier run (their probe.npz) instead of running
 RECHECK = False
+#: --set: overrides appended to every case's own (e.g. solver.acceleration="anderson": the suite under another
+#: solver setting)
+EXTRA: list[str] = []
 PROBE_FILE = "probe.npz"
 
 
@@ -199,6 +202,7 @@ def run_hard(name: str, overrides: list[str], out: Path, toml: str | None = None
     from cdsim.run import run_case
 
     path = HARD / f"{toml or name}.toml"
+    overrides = list(overrides) + EXTRA
     case = load_case(path, overrides)
     if RECHECK:
         probe = Probe()
@@ -884,9 +888,13 @@ def main(argv=None) -> int:
     ap.add_argument("--list", action="store_true", help="list the cases and exit")
     ap.add_argument("--recheck", action="store_true",
                     help="evaluate the checks on the run folders of an earlier run (probe.npz), run nothing")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an override for every case, after its own (repeatable; e.g. "
+                         "--set 'solver.acceleration=\"anderson\"')")
     a = ap.parse_args(argv)
     global RECHECK
     RECHECK = a.recheck
+    EXTRA[:] = a.set
     if a.list:
         for k, v in CASES.items():
             print(f"{k:<24} {v['checks']}")

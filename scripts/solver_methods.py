@@ -1,11 +1,11 @@
-"""The contact solvers at equal residual: Gauss-Seidel (nlgs) against APGD (cdsim/core/apgd.py) and, on
-frictionless problems, semismooth Newton (cdsim/newton.py), on the same captured problems, from the same warm
-start.
+"""The contact solvers at equal residual: Gauss-Seidel (nlgs) against Anderson-accelerated Gauss-Seidel
+(nlgs-aa, cdsim/core/anderson.py), APGD (cdsim/core/apgd.py) and, on frictionless problems, semismooth Newton
+(cdsim/newton.py), on the same captured problems, from the same warm start.
 
 Problems as in scripts/stopping_study.py (a dense packing compressed to P0 = 1e4 Pa, sheared 50 steps at
 constant sigma_yy, the next steps' problems captured with the Stepper's warm start: the cell is a body of
 both solves). For each target residual (the log's residual: rms scaled natural-map residual / mean normal
-impulse) each method runs to it (nlgs with the residual rule, checked every max(8, k/10) sweeps; APGD and
+impulse) each method runs to it (nlgs and nlgs-aa with the residual rule, checked every max(8, k/10) sweeps; APGD and
 Newton check every iteration) and reports its iterations and CPU time; with mu = 0 also the relative impulse
 error against the converged solution (APGD at 1e-12), and for every method the stress difference from
 nlgs's (the frictional impulses are not unique: docs/solver.md).
@@ -49,6 +49,12 @@ def run(pb, method, tol, max_it, ws, threads=2):
                                      RULE_RESIDUAL, 1.0, wk.mu != 0.0, order=perm,
                                      blocks=(bstart, threads, np.zeros((threads, 4))))
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    elif method == "nlgs-aa":
+        from cdsim.core import anderson
+
+        aw = anderson.anderson_work(pb.n, pb.dim if wk.mu != 0.0 else 1)
+        it, conv, res = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
+                                     RULE_RESIDUAL, 1.0, wk.mu != 0.0, anderson_work=aw)
     elif method == "newton":
         it, conv, res = newton.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, 200)
     elif method == "apgd":
@@ -83,6 +89,8 @@ def main(argv=None):
     ap.add_argument("--state", type=Path, nargs="+", default=[],
                     help="genuine packings of scripts/genuine_packing.py (instead of --dim/--n/--friction's "
                          "prepared ones): the problems of the shear continued from each")
+    ap.add_argument("--methods", nargs="+", default=None, help="the methods to run besides nlgs (nlgs-aa: "
+                    "Anderson-accelerated Gauss-Seidel, apgd, newton; default all)")
     ap.add_argument("--ref-tol", type=float, default=1e-12, help="residual of the frictionless APGD reference")
     ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "bench_cache")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "solver_methods")
@@ -94,7 +102,9 @@ def main(argv=None):
             ws = phases.APGDWork(dim, pb.n, pb.v0.shape[0])
             ref = None
             newton_ok = mu == 0.0 and pb.n <= a.newton_max
-            methods = ("nlgs", "apgd", "newton") if newton_ok else ("nlgs", "apgd")
+            methods = ("nlgs", "nlgs-aa", "apgd", "newton") if newton_ok else ("nlgs", "nlgs-aa", "apgd")
+            if a.methods:
+                methods = tuple(m for m in methods if m in a.methods or m == "nlgs")
             if a.threads:
                 methods = ("nlgs", "nlgs2")   # serial against the block-parallel sweep, wall time
             if mu == 0.0:
@@ -133,7 +143,7 @@ def write_table(out, rows):
     """Medians over the problems of each (d, mu, residual, N, method)."""
     lines = ["| d | mu | residual | N | method | iterations | CPU s | wall s | speed-up vs nlgs | impulse error | "
              "stress vs nlgs / p |", "|" + "---|" * 11]
-    order = ("nlgs", "nlgs2", "apgd", "newton")
+    order = ("nlgs", "nlgs-aa", "nlgs2", "apgd", "newton")
     for k, g in grouped(rows, ("dim", "mu", "target", "N", "method"),
                         lambda k: (k[0], k[1], -k[2], k[3], order.index(k[4]))):
         med = medians(g, ("iterations", "cpu_s", "wall_s", "speedup", "stress_diff"))

@@ -8,7 +8,8 @@ captured (the Stepper's own warm start). Each problem is solved
   * to a reference: the error rule at --ref-tol (or --ref-max sweeps, whichever first; the reference's own
     estimated error is reported: a frictional reference that does not get there is marked);
   * from the same warm start with each rule (quad: the rms impulse change over the mean normal impulse, the
-    old default; error: the estimated relative impulse error, docs/solver.md) at each tolerance.
+    old default; error: the estimated relative impulse error, docs/solver.md; quad-aa: quad with Anderson
+    acceleration, solver.acceleration) at each tolerance.
 
 Reported per solve: sweeps, CPU time, the relative impulse error ||P - P*|| / ||P*|| (L2 over all
 components) and its max-norm form, the stress error max_kl |sigma_kl - sigma*_kl| / p* (sigma = sum P (x) l /
@@ -112,8 +113,14 @@ def solve(pb, rule, tol, max_it):
                                         max_it, ws)
         est = math.nan
     else:
+        aw = None
+        if rule.endswith("-aa"):   # Anderson-accelerated Gauss-Seidel (cdsim/core/anderson.py) on the same rule
+            from cdsim.core import anderson
+
+            aw = anderson.anderson_work(pb.n, pb.dim if wk.mu != 0.0 else 1)
+            rule = rule[:-3]
         it, conv, est = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
-                                     RULES[rule], 1.0, wk.mu != 0.0)
+                                     RULES[rule], 1.0, wk.mu != 0.0, anderson_work=aw)
     t = time.process_time() - t0
     M = np.zeros((pb.dim, pb.dim))
     r = phases.contact_report(pb.n, wk.C, wk.mu, wk.v, wk.w, wk.cell.hdot, bs.DT, M)
@@ -130,6 +137,8 @@ def main(argv=None):
     ap.add_argument("--problems", type=int, default=2)
     ap.add_argument("--tol-quad", type=float, nargs="*", default=[1e-3, 1e-4, 1e-5])
     ap.add_argument("--tol-error", type=float, nargs="*", default=[1e-1, 3e-2, 1e-2, 1e-3])
+    ap.add_argument("--tol-quad-aa", type=float, nargs="*", default=[],
+                    help="tolerances of the quad rule with Anderson acceleration (rule quad-aa; solver.acceleration)")
     ap.add_argument("--ref-tol", type=float, default=1e-7)
     ap.add_argument("--ref-max", type=int, default=400000)
     ap.add_argument("--ref-method", choices=("error", "apgd"), default="error",
@@ -160,7 +169,7 @@ def main(argv=None):
             print(f"  problem {ip}: {pb.n} contacts, reference ({a.ref_method}) {ref['sweeps']} iterations, "
                   f"estimate {ref['estimate']:.1e}, residual {ref['residual']:.1e} ({ref['cpu_s']:.1f} s)",
                   flush=True)
-            for rule, tols in (("quad", a.tol_quad), ("error", a.tol_error)):
+            for rule, tols in (("quad", a.tol_quad), ("error", a.tol_error), ("quad-aa", a.tol_quad_aa)):
                 for tol in tols:
                     r, wk, M = solve(pb, rule, tol, a.max_it)
                     dP = wk.C.P - Pref

@@ -197,6 +197,21 @@ def test_solver_method_takes_only_its_stopping_rules(demo):
                      "error: solver: ", "method 'apgd' stops on 'residual' or 'flow' only")
 
 
+def test_anderson_acceleration_takes_gauss_seidel_and_its_rules(demo):
+    # Anderson extrapolates Gauss-Seidel sweeps: not another method's iterates, and not under the error rule (its
+    # estimate assumes the decay of plain sweeps)
+    code, out = cli("validate", demo, "--set", 'solver.acceleration="anderson"', "--set", 'solver.criterion="flow"')
+    assert code == 0, out
+    assert_bad_input(*cli("validate", demo, "--set", 'solver.acceleration="anderson"', "--set",
+                          'solver.method="apgd"'),
+                     "error: solver: ", "acceleration 'anderson' accelerates Gauss-Seidel sweeps")
+    assert_bad_input(*cli("validate", demo, "--set", 'solver.acceleration="anderson"', "--set",
+                          'solver.criterion="error"'),
+                     "error: solver: ", "the error estimate assumes the decay of plain Gauss-Seidel sweeps")
+    assert_bad_input(*cli("validate", demo, "--set", 'solver.acceleration="aitken"'),
+                     "error: solver.acceleration: ", "must be 'none' or 'anderson'")
+
+
 def test_bad_input_missing_required_keys(tmp_path):
     d = fault_case_dict()
     del d["simulation"]["dt"]

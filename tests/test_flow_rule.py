@@ -45,10 +45,12 @@ def test_flow_bound_without_contacts_is_zero():
     assert flow_bound(0.01, 0, C, 1.0, np.ones(4), np.eye(2), 2e-3, 1.0, 1e-4) == 0.0
 
 
-def test_each_step_stops_on_its_bound(packed_state):
+@pytest.mark.parametrize("acceleration", ["none", "anderson"])
+def test_each_step_stops_on_its_bound(packed_state, acceleration):
     # a jammed packing sheared at constant sigma_yy with the flow rule: every converged solve has an rms
     # residual velocity (recomputed from the bodies) at or below the step's bound, and the bound follows
-    # the imposed shear rate: 10x the rate, 10x the bound once the strain speed dominates
+    # the imposed shear rate: 10x the rate, 10x the bound once the strain speed dominates. With Anderson
+    # acceleration too (the rule is checked on the swept iterate, before any extrapolation)
     from helpers import case_dict
 
     from cdsim.config import case_from_dict
@@ -60,7 +62,8 @@ def test_each_step_stops_on_its_bound(packed_state):
     bounds = {}
     for rate in (1.0, 10.0):
         d = case_dict(simulation={"dimension": 2, "dt": 1e-4, "seed": 7}, contact={"friction": 0.3},
-                      solver={"tolerance": 1e-2, "criterion": "flow", "max_iterations": 20000})
+                      solver={"tolerance": 1e-2, "criterion": "flow", "max_iterations": 20000,
+                              "acceleration": acceleration})
         d["particles"] = {"from": str(packed_state[2] / "checkpoint.h5")}
         d["cell"] = {}
         d["stages"] = [{"until": {"steps": 20}, "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": 1e4},

@@ -313,3 +313,97 @@ def test_apgd_step_depends_on_its_problem_only(problems_cell):
     phases.solve_apgd(pb.n, reused.C, reused.v, reused.w, pb.inv_m, pb.inv_I, reused.cell, pb.mu, 1e-5, 1, 5000, ws)
     assert np.array_equal(fresh.C.P, reused.C.P) and np.array_equal(fresh.v, reused.v)
     assert np.array_equal(fresh.cell.hdot, reused.cell.hdot)
+
+
+# --------------------------------------------------------------------------- Anderson acceleration
+def anderson_work(pb, tol, rule, max_it=200000, period=None):
+    """(iterations, converged, rule value, Work) of Anderson-accelerated Gauss-Seidel on a copy of pb."""
+    from cdsim.core import anderson
+
+    wk = bs.Work(pb)
+    tangential = wk.mu != 0.0
+    kw = {} if period is None else {"period": period}
+    aw = anderson.anderson_work(pb.n, pb.dim if tangential else 1, **kw)
+    it, conv, crit = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it, rule,
+                                  1.0, tangential, anderson_work=aw)
+    return it, conv, crit, wk
+
+
+@pytest.mark.parametrize("n", SIZES)
+def test_anderson_reaches_the_qp_solution(problems, n):
+    """Anderson-accelerated Gauss-Seidel (cdsim/core/anderson.py) on the frictionless problem: its solution equals
+    the QP solution to 1e-8."""
+    from cdsim.core.sweep import RULE_RESIDUAL
+
+    for pb in problems[n]:
+        W, q, r0 = normal_problem(pb)
+        r_qp, _ = qp_solution(W, q, r0)
+        it, conv, res, wk = anderson_work(pb, 1e-13, RULE_RESIDUAL)
+        assert conv
+        assert np.linalg.norm(wk.C.P[:, 0] - r_qp) <= 1e-8 * np.linalg.norm(r_qp)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_anderson_keeps_velocities_and_impulses_consistent(problems_cell, dim):
+    """The extrapolation applies its impulse change to the bodies contact by contact, as a sweep does: after an
+    accelerated solve (5000 sweeps at most) the grains' velocities, spins and the cell's rate equal those
+    obtained by applying its final impulses to the warm-start bodies (apgd.put_on_bodies) to the round-off of
+    plain Gauss-Seidel (measured 3e-15 to 9e-14 relative for both; extrapolating the velocities from their own
+    history instead drifted by 1e-12 to 1e-10). A wrong history column, a missed projection or a cell component
+    left out breaks this at the size of an impulse change."""
+    from cdsim.core.apgd import put_on_bodies
+    from cdsim.core.contact import DIM
+    from cdsim.core.sweep import RULE_QUAD
+
+    for mu in (0.0, 0.5):
+        for pb in problems_cell[dim, mu]:
+            it, conv, crit, wk = anderson_work(pb, 1e-6, RULE_QUAD, max_it=5000)
+            assert it > 50
+            ref = bs.Work(pb)
+            put_on_bodies(DIM[dim], pb.n, ref.C, wk.C.P[:pb.n].copy(), ref.v, ref.w, pb.inv_m, pb.inv_I, ref.cell)
+            vs = np.abs(ref.v).max()
+            assert np.abs(wk.v - ref.v).max() <= 1e-12 * vs
+            assert np.abs(wk.w - ref.w).max() <= 1e-12 * max(np.abs(ref.w).max(), vs / 1e-3)
+            assert np.abs(wk.cell.hdot - ref.cell.hdot).max() <= 1e-11 * np.abs(ref.cell.hdot).max()
+            # the impulses are admissible: P_n >= 0, |P_t| <= mu P_n
+            P = wk.C.P[:pb.n]
+            assert P[:, 0].min() >= 0.0
+            assert (np.linalg.norm(P[:, 1:], axis=1) <= mu * P[:, 0] * (1 + 1e-12) + 1e-300).all()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_anderson_reaches_the_residual_it_claims_and_the_gauss_seidel_solution(problems_cell, dim):
+    """With the residual rule the accelerated solve stops below the tolerance, recomputed from the bodies (the
+    rule is checked on the swept iterate, not on an extrapolation). Frictionless, converged: the same impulses as
+    Gauss-Seidel (1e-7 relative) and the same cell rate. (Frictional 3D Gauss-Seidel stagnates near 1e-4, with
+    or without acceleration: the frictional tolerance is 1e-4, as for the plain rule above.)"""
+    from cdsim.core.sweep import RULE_RESIDUAL
+
+    for mu in (0.0, 0.5):
+        for pb in problems_cell[dim, mu]:
+            tol = 1e-5 if mu == 0.0 else 1e-4
+            it, conv, res, wk = anderson_work(pb, tol, RULE_RESIDUAL, max_it=100000)
+            assert conv and res < tol and abs(_residual(pb, wk) - res) <= 1e-12
+            if mu == 0.0:
+                _, ca, _, wa = anderson_work(pb, 1e-11, RULE_RESIDUAL)
+                _, cg, _, wg = gs_work(pb, 1e-10, RULE_ERROR)
+                assert ca and cg
+                p = wg.C.P[:, 0]
+                assert np.linalg.norm(wa.C.P[:, 0] - p) <= 1e-7 * np.linalg.norm(p)
+                assert np.allclose(wa.cell.hdot, wg.cell.hdot, rtol=0, atol=1e-7 * np.abs(wg.cell.hdot).max())
+
+
+def test_anderson_needs_fewer_sweeps(problems_cell):
+    """The point of the acceleration, as sweep counts (deterministic; times are benchmarks, docs/solver.md): to
+    the same residual on the 2D problems with the cell in the sweep it needs at most half of Gauss-Seidel's sweeps
+    frictionless (residual 1e-7) and at most 0.8 of them with friction (1e-5)."""
+    from cdsim.core.sweep import RULE_RESIDUAL
+
+    for mu, tol, ratio in ((0.0, 1e-7, 0.5), (0.5, 1e-5, 0.8)):
+        for pb in problems_cell[2, mu]:
+            wk = bs.Work(pb)
+            it_g, conv_g, _ = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1,
+                                           200000, RULE_RESIDUAL, 1.0, mu != 0.0)
+            it_a, conv_a, _, _ = anderson_work(pb, tol, RULE_RESIDUAL)
+            assert conv_g and conv_a
+            assert it_a <= ratio * it_g, (mu, it_a, it_g)

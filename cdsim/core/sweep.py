@@ -36,6 +36,8 @@ from numba.core.errors import TypingError
 from numba.extending import overload
 
 from cdsim.core import cellbody, jit, pjit
+from cdsim.core.anderson import begin as anderson_begin
+from cdsim.core.anderson import extrapolate as anderson_extrapolate
 from cdsim.core.bodies import axis_inv_mass, friction_of
 from cdsim.core.cellbody import CellBody
 from cdsim.core.contact import (
@@ -411,7 +413,7 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
 
 @jit
 def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu, relax,
-          tangential, tol, min_it, max_it, rule, dt=0.0, bound=np.inf):
+          tangential, tol, min_it, max_it, rule, dt=0.0, bound=np.inf, anderson=None):
     """Nonlinear Gauss-Seidel to convergence: mutates C.P, v, w, cell.hdot, cell.hdot_raw.
 
     The variant is chosen by the TYPES of three arguments, which numba resolves when it compiles solve (dead
@@ -440,6 +442,9 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     rule's tolerance leaves a contact that far off. `converged` is the rule's: a solve that met the rule but
     not yet the bound at max_it counts as converged, its end-of-step overlap (the log's max_overlap) shows the
     excess.
+    anderson: None, or an anderson.AndersonWork: Anderson acceleration (cdsim/core/anderson.py), one
+    extrapolation every anderson.state[3] sweeps that did not stop the solve (the rules are checked on the swept
+    iterate first; not with RULE_ERROR, whose estimate assumes Gauss-Seidel's own decay).
     Returns (iterations, converged, the rule's last value).
     """
     it = 0
@@ -451,6 +456,11 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
         return 0, True, 0.0
     change = np.empty(max_it if rule == RULE_ERROR else 0)
     next_check = ERROR_MIN_WINDOW + 1 if rule == RULE_ERROR else 1
+    nc = C.P.shape[1] if tangential else 1
+    period = 1
+    if anderson is not None:
+        anderson_begin(n, nc, C.P, anderson)
+        period = anderson.state[3]
     while it < max_it:
         if bstart is not None:
             dsq, dmax, sum_pn, n_pos = sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m,
@@ -467,35 +477,45 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
             dsq, dmax, sum_pn, n_pos = sweep_with(dim, reference, q0, q1, dq, perm, C, v, w, inv_m, inv_I, cell,
                                                   mu, relax, tangential)
         it += 1
+        check = True
         if rule == RULE_ERROR:
             change[it - 1] = math.sqrt(dsq)
             if it < next_check:
-                continue
-            next_check = it + max(1, it // ERROR_CHECK_DIV)
-            crit = error_estimate(change, it, n, C.P)
+                check = False
+            else:
+                next_check = it + max(1, it // ERROR_CHECK_DIV)
+                crit = error_estimate(change, it, n, C.P)
         elif rule == RULE_RESIDUAL:
             if it < next_check:
-                continue
-            next_check = it + max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV)
-            crit = scaled_residual(dim, n, C, mu, v, w, cell.hdot)
+                check = False
+            else:
+                next_check = it + max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV)
+                crit = scaled_residual(dim, n, C, mu, v, w, cell.hdot)
         elif rule == RULE_FLOW:
             if it < next_check:
-                continue
-            next_check = it + max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV)
-            crit = velocity_residual_rms(dim, n, C, mu, v, w, cell.hdot)
+                check = False
+            else:
+                next_check = it + max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV)
+                crit = velocity_residual_rms(dim, n, C, mu, v, w, cell.hdot)
         else:
             crit = criterion(dsq, dmax, sum_pn, n_pos, rule == RULE_MAX)
-        if it >= min_it and (crit < tol or rule == RULE_FLOW and crit <= tol):
-            if bound < np.inf:
-                rule_met = True
-                if it < guard_next:
-                    continue
-                if overlap_excess(dim, n, C, v, w, cell.hdot, dt, bound) > 0.0:
-                    guard_next = it + max(1, it // GUARD_CHECK_DIV)
-                    continue
-            converged = True
-            break
-        rule_met = False
+        if check:
+            if it >= min_it and (crit < tol or rule == RULE_FLOW and crit <= tol):
+                if bound < np.inf:
+                    rule_met = True
+                    if it >= guard_next:
+                        if overlap_excess(dim, n, C, v, w, cell.hdot, dt, bound) > 0.0:
+                            guard_next = it + max(1, it // GUARD_CHECK_DIV)
+                        else:
+                            converged = True
+                            break
+                else:
+                    converged = True
+                    break
+            else:
+                rule_met = False
+        if anderson is not None and it % period == 0:
+            anderson_extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, anderson)
     # a solve that met its rule but not the bound by max_it counts as converged (the rule is what `converged`
     # means; its end-of-step overlap, the log's max_overlap, shows by how much it missed the bound)
     return it, converged or rule_met, crit
