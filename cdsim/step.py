@@ -222,13 +222,13 @@ class Stepper:
         self.corr_work = None
         self.v_pos = np.zeros(self.v_shape) if self.position_correction else None
 
-    def _anderson(self, C: Contacts):
+    def _anderson(self, C: Contacts, v: np.ndarray):
         """The Anderson work space for this step's solve (solver.acceleration = "anderson"), None without."""
         if not self.accelerate:
             return None
         nc = self.dim if self.tangential else 1
-        if not anderson.fits(self.anderson_work, C.capacity, nc):
-            self.anderson_work = anderson.anderson_work(C.capacity, nc)
+        if not anderson.fits(self.anderson_work, C.capacity, nc, v.shape[0], self.dim):
+            self.anderson_work = anderson.anderson_work(C.capacity, nc, v.shape[0], self.dim)
         return self.anderson_work
 
     def set_stage(self, control: CellControl, dt: float, walls: WallControl | None = None, solver=None) -> None:
@@ -350,7 +350,7 @@ class Stepper:
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential, order=self.perm[:n_act],
                                         blocks=(self.bstart, self.threads, self.part), dt=dt,
-                                        bound=self.overlap_bound, anderson_work=self._anderson(C))
+                                        bound=self.overlap_bound, anderson_work=self._anderson(C, st.v))
         elif self.method == "newton":
             iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, newton=True)
@@ -363,7 +363,7 @@ class Stepper:
             iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential, dt=dt, bound=self.overlap_bound,
-                                        anderson_work=self._anderson(C))
+                                        anderson_work=self._anderson(C, sv))
         hdot = cell.hdot
         rate_limited = bool(clip_cell_rate(hdot, cell.hdot_raw, cell.bound))
         # ---- report of the solved step

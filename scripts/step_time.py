@@ -27,6 +27,7 @@ def main(argv=None) -> int:
     ap.add_argument("state", type=Path)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1, help="solver.threads (2: the strip-parallel sweep)")
+    ap.add_argument("--acceleration", choices=("none", "anderson"), default="none", help="solver.acceleration")
     ap.add_argument("--json", action="store_true", help="print one JSON line (scripts/genuine_packing.py reads it)")
     a = ap.parse_args(argv)
     from genuine_packing import genuine_case
@@ -39,7 +40,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"{a.state}: not a state file name of scripts/genuine_packing.py")
     numba.set_num_threads(a.threads)
     st, _ = load_state(a.state)
-    case = genuine_case(st.dim, st.n, float(m.group(1)), 1, {"max_iterations": 5000, "threads": a.threads})
+    case = genuine_case(st.dim, st.n, float(m.group(1)), 1, {"max_iterations": 5000, "threads": a.threads,
+                                                             "acceleration": a.acceleration})
     stp = bs.make_stepper(case, st, 1)
     stp.step(st)   # compile / warm up
     wall, cpu, sweeps, conv = [], [], [], []
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
                           "residual": float(rep.residual)}))
         return 0
     print(f"{a.state.name}: {np.median(wall):.4f} s per step (wall), {np.median(cpu):.4f} (CPU), "
-          f"{np.median(sweeps):.0f} sweeps, {rep.n_active} contacts")
+          f"{np.median(sweeps):.0f} sweeps, {rep.n_active} contacts, residual {rep.residual:.2e}")
     return 0
 
 

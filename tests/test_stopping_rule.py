@@ -323,7 +323,7 @@ def anderson_work(pb, tol, rule, max_it=200000, period=None):
     wk = bs.Work(pb)
     tangential = wk.mu != 0.0
     kw = {} if period is None else {"period": period}
-    aw = anderson.anderson_work(pb.n, pb.dim if tangential else 1, **kw)
+    aw = anderson.anderson_work(pb.n, pb.dim if tangential else 1, wk.v.shape[0], pb.dim, **kw)
     it, conv, crit = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it, rule,
                                   1.0, tangential, anderson_work=aw)
     return it, conv, crit, wk
@@ -345,12 +345,12 @@ def test_anderson_reaches_the_qp_solution(problems, n):
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_anderson_keeps_velocities_and_impulses_consistent(problems_cell, dim):
-    """The extrapolation applies its impulse change to the bodies contact by contact, as a sweep does: after an
-    accelerated solve (5000 sweeps at most) the grains' velocities, spins and the cell's rate equal those
-    obtained by applying its final impulses to the warm-start bodies (apgd.put_on_bodies) to the round-off of
-    plain Gauss-Seidel (measured 3e-15 to 9e-14 relative for both; extrapolating the velocities from their own
-    history instead drifted by 1e-12 to 1e-10). A wrong history column, a missed projection or a cell component
-    left out breaks this at the size of an impulse change."""
+    """The extrapolation moves the bodies with the impulses' coefficients (velocities are affine in P) and the
+    solve ends by recomputing them from the start-of-solve bodies and the total impulse change (anderson.finish):
+    after an accelerated solve (5000 sweeps at most) the grains' velocities, spins and the cell's rate equal those
+    obtained by applying its final impulses to the warm-start bodies (apgd.put_on_bodies) to round-off (measured:
+    exactly; plain Gauss-Seidel 3e-15 to 9e-14 relative; the extrapolated velocities alone drift by 1e-12 to
+    1e-10). The impulses are admissible (P_n >= 0, |P_t| <= mu P_n): the projection after the extrapolation."""
     from cdsim.core.apgd import put_on_bodies
     from cdsim.core.contact import DIM
     from cdsim.core.sweep import RULE_QUAD

@@ -11,9 +11,15 @@ dG_j = G(x_j) - G(x_{j-1}),
     gamma = argmin || f_k - dF gamma ||_2,    x_{k+1} = G(x_k) - dG gamma,
 
 then projected contact by contact on the set the Gauss-Seidel update keeps (P_n >= 0, |P_t| <= mu P_n), and
-the change applied to the bodies (contact.apply_impulse, cellbody.absorb), so that velocities and impulses stay
-consistent. One extrapolation every PERIOD sweeps (Anderson acceleration of G^PERIOD): an extrapolation costs
-about one sweep, and every second sweep needs 10-15 % more sweeps than every sweep (measured, docs/solver.md).
+the bodies moved with it. The bodies' velocities (and the cell's rate) are affine in P, so they are
+extrapolated with the same coefficients from their own history, a stream over the bodies; only what the
+projection changes is applied contact by contact (contact.apply_impulse, cellbody.absorb), and at the end of
+the solve (finish) the bodies are recomputed from the start-of-solve velocities and the total impulse change,
+contact by contact as a sweep does, so that velocities and impulses leave the solve consistent to the
+round-off of plain Gauss-Seidel (the extrapolated velocities drift from the impulses by 1e-12 to 1e-10,
+relative, through the coefficients' cancellations). One extrapolation every PERIOD sweeps (Anderson
+acceleration of G^PERIOD): an extrapolation costs a fraction of a sweep, and extrapolating after every sweep
+saves 10-15 % of the sweeps but not of the time (measured, docs/solver.md).
 
 Safeguard: the iteration is nonsmooth (contacts open, close, stick and slip), where Anderson's linear model
 does not hold and has no convergence proof. When the change f_k of a block is larger than the previous
@@ -48,41 +54,133 @@ REGULARISATION = 1e-10
 
 class AndersonWork(NamedTuple):
     """The history of one solve, for up to ``capacity`` contacts with nc impulse components each (1: the normal
-    only, frictionless scenes; d: all). Allocated once per Stepper (anderson_work)."""
+    only, frictionless scenes; d: all) and nb bodies with nv velocity components (d, and the rotation's when
+    nc > 1: 1 in 2D, 3 in 3D), then the cell's d x d rate. Allocated once per Stepper (anderson_work)."""
     d_f: np.ndarray     # (DEPTH, capacity * nc) differences of the blocks' changes f
     d_g: np.ndarray     # (DEPTH, capacity * nc) differences of the blocks' results G(x)
+    d_v: np.ndarray     # (DEPTH, nb * nv + d * d) differences of the bodies' state at G(x) (cell: hdot_raw)
     f_prev: np.ndarray  # (capacity * nc,)
     g_prev: np.ndarray  # (capacity * nc,)
+    v_prev: np.ndarray  # (nb * nv + d * d,)
     x: np.ndarray       # (capacity * nc,) the impulses at the start of the current block
+    p0: np.ndarray      # (capacity * nc,) the impulses at the start of the solve
+    v0: np.ndarray      # (nb * nv + d * d,) the bodies at the start of the solve
     gram: np.ndarray    # (DEPTH, DEPTH) dF_i . dF_j
     rhs: np.ndarray     # (DEPTH,) dF_i . f_k, then gamma
     chol: np.ndarray    # (DEPTH, DEPTH) work space of the factorisation
-    state: np.ndarray   # int64 (4,): columns filled, next column to write, 1 if f_prev / g_prev hold a block,
-                        # the period (sweeps per extrapolation)
+    state: np.ndarray   # int64 (5,): columns filled, next column to write, 1 if the *_prev hold a block, the period
+                        # (sweeps per extrapolation), extrapolations in this solve
     fnorm: np.ndarray   # (1,) ||f|| of the previous block
 
 
-def anderson_work(capacity: int, nc: int, period: int = PERIOD) -> AndersonWork:
+def _body_size(nc: int, nb: int, d: int) -> tuple[int, int]:
+    nv = d + ((1 if d == 2 else 3) if nc > 1 else 0)
+    return nv, nb * nv + d * d
+
+
+def anderson_work(capacity: int, nc: int, nb: int, d: int, period: int = PERIOD) -> AndersonWork:
+    """The work space of a solve of up to `capacity` contacts (nc components each) between nb bodies in d
+    dimensions, extrapolating every `period` sweeps."""
     size = capacity * nc
-    return AndersonWork(np.zeros((DEPTH, size)), np.zeros((DEPTH, size)), np.zeros(size), np.zeros(size),
-                        np.zeros(size), np.zeros((DEPTH, DEPTH)), np.zeros(DEPTH), np.zeros((DEPTH, DEPTH)),
-                        np.array([0, 0, 0, period], np.int64), np.zeros(1))
+    bsize = _body_size(nc, nb, d)[1]
+    return AndersonWork(np.zeros((DEPTH, size)), np.zeros((DEPTH, size)), np.zeros((DEPTH, bsize)), np.zeros(size),
+                        np.zeros(size), np.zeros(bsize), np.zeros(size), np.zeros(size), np.zeros(bsize),
+                        np.zeros((DEPTH, DEPTH)), np.zeros(DEPTH), np.zeros((DEPTH, DEPTH)),
+                        np.array([0, 0, 0, period, 0], np.int64), np.zeros(1))
 
 
-def fits(aw: AndersonWork | None, capacity: int, nc: int) -> bool:
-    """Whether aw is the work space anderson_work(capacity, nc) would make (its layout depends on both)."""
-    return aw is not None and aw.x.shape[0] == capacity * nc
+def fits(aw: AndersonWork | None, capacity: int, nc: int, nb: int, d: int) -> bool:
+    """Whether aw is the work space anderson_work(capacity, nc, nb, d) would make (its layout depends on all)."""
+    return (aw is not None and aw.x.shape[0] == capacity * nc
+            and aw.v_prev.shape[0] == _body_size(nc, nb, d)[1])
 
 
 @jit
-def begin(n, nc, P, aw):
-    """Start a solve: no history; x <- P (the warm start)."""
+def _bodies_to(v, w, raw, nv, out):
+    """out <- the bodies' state: per body its velocity (d) and, when nv > d, its rotation (2D: w[:, 2]; 3D:
+    w[:, :3]), then the cell's hdot_raw (d x d)."""
+    nb, d = v.shape
+    for b in range(nb):
+        for r in range(d):
+            out[b * nv + r] = v[b, r]
+        if nv > d:
+            if d == 2:
+                out[b * nv + 2] = w[b, 2]
+            else:
+                for r in range(3):
+                    out[b * nv + d + r] = w[b, r]
+    o = nb * nv
+    for a in range(d):
+        for e in range(d):
+            out[o + a * d + e] = raw[a, e]
+
+
+@jit
+def _bodies_from(src, nv, v, w, raw):
+    """The inverse of _bodies_to: v, w (the components _bodies_to takes) and raw <- src."""
+    nb, d = v.shape
+    for b in range(nb):
+        for r in range(d):
+            v[b, r] = src[b * nv + r]
+        if nv > d:
+            if d == 2:
+                w[b, 2] = src[b * nv + 2]
+            else:
+                for r in range(3):
+                    w[b, r] = src[b * nv + d + r]
+    o = nb * nv
+    for a in range(d):
+        for e in range(d):
+            raw[a, e] = src[o + a * d + e]
+
+
+@jit
+def begin(n, nc, P, v, w, cell, aw):
+    """Start a solve: no history; x, p0 <- P (the warm start), v0 <- the bodies."""
     aw.state[0] = 0
     aw.state[1] = 0
     aw.state[2] = 0
+    aw.state[4] = 0
     for k in range(n):
         for r in range(nc):
             aw.x[k * nc + r] = P[k, r]
+            aw.p0[k * nc + r] = P[k, r]
+    nv = (aw.v0.shape[0] - v.shape[1] ** 2) // v.shape[0]
+    _bodies_to(v, w, cell.hdot_raw, nv, aw.v0)
+
+
+@jit
+def _clip_cell(cell):
+    for c in range(cell.comps.shape[0]):
+        a = cell.comps[c, 0]
+        e = cell.comps[c, 1]
+        lim = cell.bound[a, e]
+        cell.hdot[a, e] = min(max(cell.hdot_raw[a, e], -lim), lim)
+
+
+@jit
+def finish(dim, n, nc, C, v, w, inv_m, inv_I, cell, aw):
+    """End a solve that extrapolated: the bodies <- their start-of-solve state plus the total impulse change
+    P - p0, applied contact by contact (apply_impulse, absorb), as Gauss-Seidel's own sweeps would have left
+    them. Mutates v, w, cell.hdot(_raw)."""
+    if aw.state[4] == 0:
+        return
+    d = len(dim)
+    nv = (aw.v0.shape[0] - d * d) // v.shape[0]
+    _bodies_from(aw.v0, nv, v, w, cell.hdot_raw)
+    _clip_cell(cell)
+    dP = np.zeros(d)
+    pw = np.zeros(3)
+    cell_on = cell.comps.shape[0] > 0
+    for k in range(n):
+        moved = False
+        for r in range(nc):
+            dP[r] = C.P[k, r] - aw.p0[k * nc + r]
+            moved = moved or dP[r] != 0.0
+        if moved:
+            apply_impulse(dim, C, k, dP, v, w, inv_m, inv_I, pw)
+            if cell_on:
+                cellbody.absorb(cell, C.J, k, pw[0], pw[1], pw[2])
 
 
 @jit
@@ -125,38 +223,59 @@ def _solve_gram(aw, filled):
 @jit
 def extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw):
     """After a block of sweeps (C.P = G(x)): update the history and, unless the block's change grew (restart),
-    replace P by the projected extrapolation, its change applied contact by contact to the grains and the cell
-    (contact.apply_impulse, cellbody.absorb with the cell's rate bound), as a sweep applies its own: velocities
-    and impulses stay consistent to the round-off of plain Gauss-Seidel. (Extrapolating the bodies' velocities
-    with the same coefficients from their own history, velocities being affine in P, was no faster here and
-    let them drift from the impulses by 1e-12 to 1e-10 relative through the coefficients' cancellations.) The
-    passes stream over contiguous rows, the dot products by np.dot. Mutates C.P, v, w, cell.hdot(_raw) and aw.
-    Returns 1 if it extrapolated, 0 if not."""
+    replace P by the projected extrapolation and the bodies by theirs (module docstring). Two passes over the
+    contacts (at 10^5 contacts the history no longer fits in cache: an extrapolation is bound by memory
+    traffic), two over the bodies. Mutates C.P, v, w, cell.hdot(_raw) and aw. Returns 1 if it extrapolated, 0
+    if not."""
     P = C.P
     d = len(dim)
     m = aw.d_f.shape[0]
     filled = aw.state[0]
     c = aw.state[1]
     have_prev = aw.state[2] == 1
-    size = n * nc
     dF = aw.d_f
     dG = aw.d_g
+    dV = aw.d_v
     x = aw.x
     fp = aw.f_prev
     gp = aw.g_prev
-    # pass 1: f = G(x) - x and the new columns dF, dG (overwriting the oldest when the history is full); x <- G(x)
+    raw = cell.hdot_raw
+    nb = v.shape[0]
+    bsize = aw.v_prev.shape[0]
+    nv = (bsize - d * d) // nb
+    # pass 1: f = G(x) - x, the new columns dF, dG (overwriting the oldest when the history is full), and the new
+    # column's dot products with the others and with f; x <- G(x)
+    gr = np.zeros(m)   # the new Gram row
+    rh = np.zeros(m)   # dF' f
     f2 = 0.0
+    cc = 0.0
+    cf = 0.0
     for k in range(n):
         for r in range(nc):
             q = k * nc + r
             g = P[k, r]
             f = g - x[q]
             f2 += f * f
-            dF[c, q] = f - fp[q]
+            df = f - fp[q]
+            for j in range(filled):   # column c is read before it is overwritten: its entry is replaced below
+                col = dF[j, q]
+                gr[j] += df * col
+                rh[j] += f * col
+            cc += df * df
+            cf += f * df
+            dF[c, q] = df
             dG[c, q] = g - gp[q]
             fp[q] = f
             gp[q] = g
             x[q] = g
+    # the bodies' new column: dV <- state - v_prev, v_prev <- state (the state written into dV's row first)
+    row = dV[c]
+    vp = aw.v_prev
+    _bodies_to(v, w, raw, nv, row)
+    for q in range(bsize):
+        b = row[q]
+        row[q] = b - vp[q]
+        vp[q] = b
     fn = math.sqrt(f2)
     restart = have_prev and fn > aw.fnorm[0]
     aw.fnorm[0] = fn
@@ -169,31 +288,53 @@ def extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw):
         return 0
     if filled < m:
         filled += 1
-    newc = dF[c, :size]
+    gr[c] = cc
+    rh[c] = cf
     for j in range(filled):
-        col = dF[j, :size]
-        gj = np.dot(newc, col)
-        aw.gram[c, j] = gj
-        aw.gram[j, c] = gj
-        aw.rhs[j] = np.dot(fp[:size], col)
+        aw.gram[c, j] = gr[j]
+        aw.gram[j, c] = gr[j]
+        aw.rhs[j] = rh[j]
     aw.state[0] = filled
     aw.state[1] = (c + 1) % m
     gamma = aw.rhs
     if not _solve_gram(aw, filled):
         return 0
-    # pass 2: x <- G(x) - dG gamma
-    for j in range(filled):
-        gj = gamma[j]
-        dgj = dG[j]
-        for q in range(size):
-            x[q] -= gj * dgj[q]
-    # pass 3: x projected on P_n >= 0, |P_t| <= mu P_n (the set the Gauss-Seidel update keeps); P <- x, its change
-    # applied to the bodies
+    aw.state[4] += 1
+    # bodies: state <- state(G(x)) - dV gamma (the cell through hdot_raw, clipped to its bound after)
+    for b in range(nb):
+        o = b * nv
+        for r in range(nv):
+            s = 0.0
+            for j in range(filled):
+                s += gamma[j] * dV[j, o + r]
+            if r < d:
+                v[b, r] -= s
+            elif d == 2:
+                w[b, 2] -= s
+            else:
+                w[b, r - d] -= s
+    cell_on = cell.comps.shape[0] > 0
+    if cell_on:
+        o = nb * nv
+        for a in range(d):
+            for e in range(d):
+                s = 0.0
+                for j in range(filled):
+                    s += gamma[j] * dV[j, o + a * d + e]
+                raw[a, e] -= s
+        _clip_cell(cell)
+    # pass 2, contacts: x <- G(x) - dG gamma (x holds G(x)), projected on P_n >= 0, |P_t| <= mu P_n (the set the
+    # Gauss-Seidel update keeps); P <- x; what the projection changed is applied to the bodies
     dP = np.zeros(d)
     pw = np.zeros(3)
-    cell_on = cell.comps.shape[0] > 0
     for k in range(n):
         o = k * nc
+        for r in range(nc):
+            s = x[o + r]
+            for j in range(filled):
+                s -= gamma[j] * dG[j, o + r]
+            x[o + r] = s
+            dP[r] = s
         pn = max(x[o], 0.0)
         x[o] = pn
         if nc > 1:
@@ -208,7 +349,7 @@ def extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw):
                     x[o + r] *= f
         moved = False
         for r in range(nc):
-            dP[r] = x[o + r] - P[k, r]
+            dP[r] = x[o + r] - dP[r]
             moved = moved or dP[r] != 0.0
             P[k, r] = x[o + r]
         if moved:

@@ -38,6 +38,7 @@ from numba.extending import overload
 from cdsim.core import cellbody, jit, pjit
 from cdsim.core.anderson import begin as anderson_begin
 from cdsim.core.anderson import extrapolate as anderson_extrapolate
+from cdsim.core.anderson import finish as anderson_finish
 from cdsim.core.bodies import axis_inv_mass, friction_of
 from cdsim.core.cellbody import CellBody
 from cdsim.core.contact import (
@@ -459,7 +460,7 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     nc = C.P.shape[1] if tangential else 1
     period = 1
     if anderson is not None:
-        anderson_begin(n, nc, C.P, anderson)
+        anderson_begin(n, nc, C.P, v, w, cell, anderson)
         period = anderson.state[3]
     while it < max_it:
         if bstart is not None:
@@ -516,6 +517,8 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
                 rule_met = False
         if anderson is not None and it % period == 0:
             anderson_extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, anderson)
+    if anderson is not None:
+        anderson_finish(dim, n, nc, C, v, w, inv_m, inv_I, cell, anderson)
     # a solve that met its rule but not the bound by max_it counts as converged (the rule is what `converged`
     # means; its end-of-step overlap, the log's max_overlap, shows by how much it missed the bound)
     return it, converged or rule_met, crit
