@@ -59,9 +59,12 @@ def run_one(seed: int, name: str, out: Path) -> dict:
     ke = hold["translational_energy"].to_numpy() / N / (1e-6 * P0 * D_MEAN ** 2)
     drift = np.abs(hold["packing_fraction"].to_numpy() - comp["packing_fraction"].iloc[-1])
     at_rest = "stage_end:equilibrium" in str(comp["event"].iloc[-1])
+    held = len(hold) > 0   # a compression that runs into its safety limit leaves no hold (exit 3)
     row = {"seed": seed, "setting": name, "exit": res.exit_code, "equilibrium": at_rest,
-           "compress_steps": int(comp["step"].iloc[-1]), "ke_max": float(ke.max()), "drift_max": float(drift.max()),
-           "sweeps_compress": float(comp["iterations"].mean()), "sweeps_hold": float(hold["iterations"].mean())}
+           "compress_steps": int(comp["step"].iloc[-1]), "ke_max": float(ke.max()) if held else math.nan,
+           "drift_max": float(drift.max()) if held else math.nan,
+           "sweeps_compress": float(comp["iterations"].mean()),
+           "sweeps_hold": float(hold["iterations"].mean()) if held else math.nan}
     row["passes"] = bool(at_rest and row["ke_max"] < 1.0 and row["drift_max"] < 1e-4)
     return row
 

@@ -53,6 +53,10 @@ SETTINGS = {
     "apgd-flow1e-1": {"method": "apgd", "criterion": "flow", "tolerance": 1e-1},
     "apgd-flow1e-2": {"method": "apgd", "criterion": "flow", "tolerance": 1e-2},
     "apgd-flow1e-4": {"method": "apgd", "criterion": "flow", "tolerance": 1e-4},
+    # Gauss-Seidel with Anderson acceleration (cdsim/core/anderson.py; the overlap bound as without it)
+    "aa-quad-velocity": {"criterion": "quad", "tolerance": 1e-3, "acceleration": "anderson"},
+    "aa-flow1e-1-velocity": {"criterion": "flow", "tolerance": 1e-1, "acceleration": "anderson"},
+    "aa-flow1e-4-velocity": {"criterion": "flow", "tolerance": 1e-4, "acceleration": "anderson"},
 }
 
 

@@ -107,6 +107,9 @@ def main(argv=None):
                 methods = tuple(m for m in methods if m in a.methods or m == "nlgs")
             if a.threads:
                 methods = ("nlgs", "nlgs2")   # serial against the block-parallel sweep, wall time
+            for method in methods:   # load each compiled solve once (numba's cache), outside the timings
+                run(pb, method, 1e-1, 20, ws)
+                ws.lip[0] = 0.0
             if mu == 0.0:
                 r, ref, _ = run(pb, "apgd", a.ref_tol, 200000, ws)
                 print(f"  problem {ip}: {pb.n} contacts, reference (APGD) {r['iterations']} iterations, "

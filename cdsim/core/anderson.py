@@ -18,8 +18,8 @@ the solve (finish) the bodies are recomputed from the start-of-solve velocities 
 contact by contact as a sweep does, so that velocities and impulses leave the solve consistent to the
 round-off of plain Gauss-Seidel (the extrapolated velocities drift from the impulses by 1e-12 to 1e-10,
 relative, through the coefficients' cancellations). One extrapolation every PERIOD sweeps (Anderson
-acceleration of G^PERIOD): an extrapolation costs a fraction of a sweep, and extrapolating after every sweep
-saves 10-15 % of the sweeps but not of the time (measured, docs/solver.md).
+acceleration of G^PERIOD): an extrapolation costs 0.5-0.7 sweep, and extrapolating after every sweep saves
+10-15 % of the sweeps but not of the time (measured, docs/solver.md).
 
 Safeguard: the iteration is nonsmooth (contacts open, close, stick and slip), where Anderson's linear model
 does not hold and has no convergence proof. When the change f_k of a block is larger than the previous
@@ -43,11 +43,14 @@ from cdsim.core import cellbody, jit
 from cdsim.core.bodies import friction_of
 from cdsim.core.contact import apply_impulse
 
-#: depth m: how many past blocks the extrapolation combines (5 and 10 needed the same sweeps, 3 a few more:
-#: docs/solver.md)
+#: depth m: how many past blocks the extrapolation combines (on the genuine 10^4-disk problems 10 needed the same
+#: sweeps as 5, and 3 1-3 % more, in a prototype of this module)
 DEPTH = 5
 #: sweeps per extrapolation
 PERIOD = 2
+#: the acceleration starts after this many plain sweeps (begin): a solve that stops sooner pays nothing for it
+#: (measured: a 9-sweep solve of 10^4 spheres ran 11 % slower with it from the first sweep)
+START = 8
 #: the Tikhonov term of the normal equations, relative to the Gram matrix's mean diagonal
 REGULARISATION = 1e-10
 
@@ -68,8 +71,8 @@ class AndersonWork(NamedTuple):
     gram: np.ndarray    # (DEPTH, DEPTH) dF_i . dF_j
     rhs: np.ndarray     # (DEPTH,) dF_i . f_k, then gamma
     chol: np.ndarray    # (DEPTH, DEPTH) work space of the factorisation
-    state: np.ndarray   # int64 (5,): columns filled, next column to write, 1 if the *_prev hold a block, the period
-                        # (sweeps per extrapolation), extrapolations in this solve
+    state: np.ndarray   # int64 (6,): columns filled, next column to write, 1 if the *_prev hold a block, the period
+                        # (sweeps per extrapolation), extrapolations in this solve, the sweeps before the start
     fnorm: np.ndarray   # (1,) ||f|| of the previous block
 
 
@@ -78,15 +81,15 @@ def _body_size(nc: int, nb: int, d: int) -> tuple[int, int]:
     return nv, nb * nv + d * d
 
 
-def anderson_work(capacity: int, nc: int, nb: int, d: int, period: int = PERIOD) -> AndersonWork:
+def anderson_work(capacity: int, nc: int, nb: int, d: int, period: int = PERIOD, start: int = START) -> AndersonWork:
     """The work space of a solve of up to `capacity` contacts (nc components each) between nb bodies in d
-    dimensions, extrapolating every `period` sweeps."""
+    dimensions, extrapolating every `period` sweeps after the first `start`."""
     size = capacity * nc
     bsize = _body_size(nc, nb, d)[1]
     return AndersonWork(np.zeros((DEPTH, size)), np.zeros((DEPTH, size)), np.zeros((DEPTH, bsize)), np.zeros(size),
                         np.zeros(size), np.zeros(bsize), np.zeros(size), np.zeros(size), np.zeros(bsize),
                         np.zeros((DEPTH, DEPTH)), np.zeros(DEPTH), np.zeros((DEPTH, DEPTH)),
-                        np.array([0, 0, 0, period, 0], np.int64), np.zeros(1))
+                        np.array([0, 0, 0, period, 0, start], np.int64), np.zeros(1))
 
 
 def fits(aw: AndersonWork | None, capacity: int, nc: int, nb: int, d: int) -> bool:
@@ -136,7 +139,8 @@ def _bodies_from(src, nv, v, w, raw):
 
 @jit
 def begin(n, nc, P, v, w, cell, aw):
-    """Start a solve: no history; x, p0 <- P (the warm start), v0 <- the bodies."""
+    """Start the acceleration (after aw.state[5] plain sweeps of the solve): no history; x, p0 <- P, v0 <- the
+    bodies (consistent with P: plain sweeps so far)."""
     aw.state[0] = 0
     aw.state[1] = 0
     aw.state[2] = 0
@@ -160,9 +164,9 @@ def _clip_cell(cell):
 
 @jit
 def finish(dim, n, nc, C, v, w, inv_m, inv_I, cell, aw):
-    """End a solve that extrapolated: the bodies <- their start-of-solve state plus the total impulse change
-    P - p0, applied contact by contact (apply_impulse, absorb), as Gauss-Seidel's own sweeps would have left
-    them. Mutates v, w, cell.hdot(_raw)."""
+    """End a solve that extrapolated: the bodies <- their state at the start of the acceleration plus the total
+    impulse change P - p0 since, applied contact by contact (apply_impulse, absorb), as Gauss-Seidel's own
+    sweeps would have left them. Mutates v, w, cell.hdot(_raw)."""
     if aw.state[4] == 0:
         return
     d = len(dim)

@@ -443,8 +443,8 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     rule's tolerance leaves a contact that far off. `converged` is the rule's: a solve that met the rule but
     not yet the bound at max_it counts as converged, its end-of-step overlap (the log's max_overlap) shows the
     excess.
-    anderson: None, or an anderson.AndersonWork: Anderson acceleration (cdsim/core/anderson.py), one
-    extrapolation every anderson.state[3] sweeps that did not stop the solve (the rules are checked on the swept
+    anderson: None, or an anderson.AndersonWork: Anderson acceleration (cdsim/core/anderson.py): after
+    anderson.state[5] plain sweeps, one extrapolation every anderson.state[3] sweeps that did not stop the solve (the rules are checked on the swept
     iterate first; not with RULE_ERROR, whose estimate assumes Gauss-Seidel's own decay).
     Returns (iterations, converged, the rule's last value).
     """
@@ -459,9 +459,13 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     next_check = ERROR_MIN_WINDOW + 1 if rule == RULE_ERROR else 1
     nc = C.P.shape[1] if tangential else 1
     period = 1
+    start = 0
     if anderson is not None:
-        anderson_begin(n, nc, C.P, v, w, cell, anderson)
+        anderson.state[4] = 0   # no extrapolation yet (finish does nothing for a solve that stops before start)
         period = anderson.state[3]
+        start = anderson.state[5]
+        if start == 0:
+            anderson_begin(n, nc, C.P, v, w, cell, anderson)
     while it < max_it:
         if bstart is not None:
             dsq, dmax, sum_pn, n_pos = sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m,
@@ -515,8 +519,11 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
                     break
             else:
                 rule_met = False
-        if anderson is not None and it % period == 0:
-            anderson_extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, anderson)
+        if anderson is not None and it >= start:
+            if it == start:
+                anderson_begin(n, nc, C.P, v, w, cell, anderson)
+            elif (it - start) % period == 0:
+                anderson_extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, anderson)
     if anderson is not None:
         anderson_finish(dim, n, nc, C, v, w, inv_m, inv_I, cell, anderson)
     # a solve that met its rule but not the bound by max_it counts as converged (the rule is what `converged`

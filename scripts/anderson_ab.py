@@ -1,0 +1,95 @@
+"""Plain against Anderson-accelerated Gauss-Seidel (solver.acceleration, cdsim/core/anderson.py) on the same
+captured contact problems, from the same warm start, at one stopping rule: sweeps and wall time per solve,
+the two solved alternately (medians of --repeats rounds after one untimed round), so that a machine whose
+speed drifts affects both alike.
+
+    python scripts/anderson_ab.py --state runs/genuine2d/genuine_2d_N10000_mu0.5_s1.h5 --tol 1e-3
+    python scripts/anderson_ab.py --run runs/yade_aa/q1e-4_s1 --case ../shared/peers/yade2d/shear2d.toml \\
+        --set simulation.seed=1 --tol 1e-4 --max-it 10000
+
+--state: a packing of scripts/genuine_packing.py (the problems of its shear continued); --run: a run folder
+(its checkpoint.h5) with the case that made it (--case, --set): the problems of that case's stage 1 continued
+from the checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+
+def problems(a):
+    from cdsim import bench_speed as bs
+
+    if a.state is not None:
+        from stopping_study import genuine_problems
+
+        return genuine_problems(a.state, a.problems)[3]
+    from cdsim.config import load_case
+    from cdsim.io.checkpoint import load_state
+
+    case = load_case(a.case, a.set)
+    st, _ = load_state(a.run / "checkpoint.h5")
+    return bs.capture_problems(case, st, 2 * a.problems - 1, every=2)
+
+
+def solve(pb, accelerate, rule, tol, max_it):
+    from cdsim import bench_speed as bs
+    from cdsim import phases
+    from cdsim.core import anderson
+
+    wk = bs.Work(pb)
+    tangential = wk.mu != 0.0
+    aw = (anderson.anderson_work(pb.n, pb.dim if tangential else 1, wk.v.shape[0], pb.dim) if accelerate
+          else None)
+    t0 = time.perf_counter()
+    it, conv, _ = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 2, max_it, rule,
+                               1.0, tangential, anderson_work=aw)
+    return it, time.perf_counter() - t0, wk.residual()
+
+
+def main(argv=None) -> int:
+    from cdsim.core.sweep import RULES
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--state", type=Path)
+    src.add_argument("--run", type=Path)
+    ap.add_argument("--case", type=Path, help="with --run: the case file of the run")
+    ap.add_argument("--set", action="append", default=[], help="with --run: the run's overrides (repeatable)")
+    ap.add_argument("--rule", choices=sorted(set(RULES) - {"error"}), default="quad")
+    ap.add_argument("--tol", type=float, default=1e-3)
+    ap.add_argument("--max-it", type=int, default=100000)
+    ap.add_argument("--problems", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=5)
+    a = ap.parse_args(argv)
+    if a.run is not None and a.case is None:
+        ap.error("--run needs --case")
+    pbs = problems(a)
+    rule = RULES[a.rule]
+    out = {False: ([], [], []), True: ([], [], [])}
+    for rnd in range(a.repeats + 1):
+        for pb in pbs:
+            for accelerate in (False, True):
+                it, t, res = solve(pb, accelerate, rule, a.tol, a.max_it)
+                if rnd > 0:   # round 0 loads the compiled solves (numba's cache)
+                    for lst, x in zip(out[accelerate], (it, t, res)):
+                        lst.append(x)
+    (ig, tg, rg), (ia, ta, ra) = out[False], out[True]
+    print(f"{len(pbs)} problem(s), {pbs[0].n} contacts, {a.rule} {a.tol:g}: plain {np.median(ig):.0f} sweeps "
+          f"{np.median(tg) * 1e3:.1f} ms (residual {np.median(rg):.2e}); anderson {np.median(ia):.0f} sweeps "
+          f"{np.median(ta) * 1e3:.1f} ms ({np.median(ra):.2e}); speed-up {np.sum(tg) / np.sum(ta):.2f}, sweeps "
+          f"{np.sum(ig) / np.sum(ia):.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
