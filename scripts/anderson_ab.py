@@ -81,7 +81,7 @@ def main(argv=None) -> int:
             for accelerate in (False, True):
                 it, t, res = solve(pb, accelerate, rule, a.tol, a.max_it)
                 if rnd > 0:   # round 0 loads the compiled solves (numba's cache)
-                    for lst, x in zip(out[accelerate], (it, t, res)):
+                    for lst, x in zip(out[accelerate], (it, t, res), strict=True):
                         lst.append(x)
     (ig, tg, rg), (ia, ta, ra) = out[False], out[True]
     print(f"{len(pbs)} problem(s), {pbs[0].n} contacts, {a.rule} {a.tol:g}: plain {np.median(ig):.0f} sweeps "

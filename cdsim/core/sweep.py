@@ -444,8 +444,9 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     not yet the bound at max_it counts as converged, its end-of-step overlap (the log's max_overlap) shows the
     excess.
     anderson: None, or an anderson.AndersonWork: Anderson acceleration (cdsim/core/anderson.py): after
-    anderson.state[5] plain sweeps, one extrapolation every anderson.state[3] sweeps that did not stop the solve (the rules are checked on the swept
-    iterate first; not with RULE_ERROR, whose estimate assumes Gauss-Seidel's own decay).
+    anderson.state[5] plain sweeps, one extrapolation every anderson.state[3] sweeps that did not stop the solve
+    (the rules are checked on the swept iterate first; not with RULE_ERROR, whose estimate assumes Gauss-Seidel's
+    own decay).
     Returns (iterations, converged, the rule's last value).
     """
     it = 0
