@@ -14,12 +14,13 @@ then projected contact by contact on the set the Gauss-Seidel update keeps (P_n 
 the bodies moved with it. The bodies' velocities (and the cell's rate) are affine in P, so they are
 extrapolated with the same coefficients from their own history, a stream over the bodies; only what the
 projection changes is applied contact by contact (contact.apply_impulse, cellbody.absorb), and at the end of
-the solve (finish) the bodies are recomputed from the start-of-solve velocities and the total impulse change,
+the solve (finish) the bodies are recomputed from their state at the start of the acceleration and the total
+impulse change since,
 contact by contact as a sweep does, so that velocities and impulses leave the solve consistent to the
 round-off of plain Gauss-Seidel (the extrapolated velocities drift from the impulses by 1e-12 to 1e-10,
 relative, through the coefficients' cancellations). One extrapolation every PERIOD sweeps (Anderson
-acceleration of G^PERIOD): an extrapolation costs 0.5-0.7 sweep, and extrapolating after every sweep saves
-10-15 % of the sweeps but not of the time (measured, docs/solver.md).
+acceleration of G^PERIOD), after START plain ones: an extrapolation costs 0.5-0.7 sweep; extrapolating after
+every sweep saves 10-15 % of the sweeps, and every third sweep was slower at 10^5 disks (docs/solver.md).
 
 Safeguard: the iteration is nonsmooth (contacts open, close, stick and slip), where Anderson's linear model
 does not hold and has no convergence proof. When the change f_k of a block is larger than the previous
@@ -30,7 +31,7 @@ extrapolated point, the fixed-point residual there. The error rule's estimate as
 decay of the change and is not offered with it (config.Solver).
 
 The least-squares problem is solved by its m x m normal equations (the Gram matrix of dF, updated by one row
-per block) with a Tikhonov term 1e-10 of its trace: m <= 10 here, so a Cholesky factorisation written out is
+per block) with a Tikhonov term 1e-10 of its mean diagonal: m <= 10 here, so a Cholesky factorisation written out is
 cheaper than a library call and needs no LAPACK.
 """
 
