@@ -41,14 +41,15 @@ def problems(a):
     return bs.capture_problems(case, st, 2 * a.problems - 1, every=2)
 
 
-def solve(pb, accelerate, rule, tol, max_it):
+def solve(pb, accelerate, rule, tol, max_it, period=None):
     from cdsim import bench_speed as bs
     from cdsim import phases
     from cdsim.core import anderson
 
     wk = bs.Work(pb)
     tangential = wk.mu != 0.0
-    aw = (anderson.anderson_work(pb.n, pb.dim if tangential else 1, wk.v.shape[0], pb.dim) if accelerate
+    kw = {} if period is None else {"period": period}
+    aw = (anderson.anderson_work(pb.n, pb.dim if tangential else 1, wk.v.shape[0], pb.dim, **kw) if accelerate
           else None)
     t0 = time.perf_counter()
     it, conv, _ = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 2, max_it, rule,
@@ -70,6 +71,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-it", type=int, default=100000)
     ap.add_argument("--problems", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--period", type=int, default=None, help="sweeps per extrapolation (default anderson.PERIOD)")
     a = ap.parse_args(argv)
     if a.run is not None and a.case is None:
         ap.error("--run needs --case")
@@ -79,7 +81,7 @@ def main(argv=None) -> int:
     for rnd in range(a.repeats + 1):
         for pb in pbs:
             for accelerate in (False, True):
-                it, t, res = solve(pb, accelerate, rule, a.tol, a.max_it)
+                it, t, res = solve(pb, accelerate, rule, a.tol, a.max_it, a.period)
                 if rnd > 0:   # round 0 loads the compiled solves (numba's cache)
                     for lst, x in zip(out[accelerate], (it, t, res), strict=True):
                         lst.append(x)

@@ -20,7 +20,8 @@ contact by contact as a sweep does, so that velocities and impulses leave the so
 round-off of plain Gauss-Seidel (the extrapolated velocities drift from the impulses by 1e-12 to 1e-10,
 relative, through the coefficients' cancellations). One extrapolation every PERIOD sweeps (Anderson
 acceleration of G^PERIOD), after START plain ones: an extrapolation costs 0.5-0.7 sweep; extrapolating after
-every sweep saves 10-15 % of the sweeps, and every third sweep was slower at 10^5 disks (docs/solver.md).
+every sweep saved 10-17 % of the sweeps but was slower with friction and as fast without, every third sweep
+was slower at 10^5 disks (docs/solver.md).
 
 Safeguard: the iteration is nonsmooth (contacts open, close, stick and slip), where Anderson's linear model
 does not hold and has no convergence proof. When the change f_k of a block is larger than the previous
