@@ -609,6 +609,15 @@ class Work:
             c = CellBody(c.hdot, c.hdot_raw, c.bound, np.zeros((0, 2), np.int64), np.zeros((d, d)), 0.0)
         self.cell = _cell_copy(c)
 
+    def anderson_work(self, period: int | None = None):
+        """An anderson.AndersonWork for a solve of this problem (solver.acceleration = "anderson"; the
+        frictionless layout when mu = 0, as the Stepper's)."""
+        from cdsim.core import anderson
+
+        nc = self.pb.dim if self.mu != 0.0 else 1
+        kw = {} if period is None else {"period": period}
+        return anderson.anderson_work(self.pb.n, nc, self.v.shape[0], self.pb.dim, **kw)
+
     @property
     def P(self) -> np.ndarray:  # noqa: N802
         return self.C.P

@@ -44,13 +44,10 @@ def problems(a):
 def solve(pb, accelerate, rule, tol, max_it, period=None):
     from cdsim import bench_speed as bs
     from cdsim import phases
-    from cdsim.core import anderson
 
     wk = bs.Work(pb)
     tangential = wk.mu != 0.0
-    kw = {} if period is None else {"period": period}
-    aw = (anderson.anderson_work(pb.n, pb.dim if tangential else 1, wk.v.shape[0], pb.dim, **kw) if accelerate
-          else None)
+    aw = wk.anderson_work(period) if accelerate else None
     t0 = time.perf_counter()
     it, conv, _ = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 2, max_it, rule,
                                1.0, tangential, anderson_work=aw)

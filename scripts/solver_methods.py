@@ -50,9 +50,7 @@ def run(pb, method, tol, max_it, ws, threads=2):
                                      blocks=(bstart, threads, np.zeros((threads, 4))))
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     elif method == "nlgs-aa":
-        from cdsim.core import anderson
-
-        aw = anderson.anderson_work(pb.n, pb.dim if wk.mu != 0.0 else 1, wk.v.shape[0], pb.dim)
+        aw = wk.anderson_work()
         it, conv, res = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
                                      RULE_RESIDUAL, 1.0, wk.mu != 0.0, anderson_work=aw)
     elif method == "newton":

@@ -115,9 +115,7 @@ def solve(pb, rule, tol, max_it):
     else:
         aw = None
         if rule.endswith("-aa"):   # Anderson-accelerated Gauss-Seidel (cdsim/core/anderson.py) on the same rule
-            from cdsim.core import anderson
-
-            aw = anderson.anderson_work(pb.n, pb.dim if wk.mu != 0.0 else 1, wk.v.shape[0], pb.dim)
+            aw = wk.anderson_work()
             rule = rule[:-3]
         it, conv, est = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
                                      RULES[rule], 1.0, wk.mu != 0.0, anderson_work=aw)

@@ -318,12 +318,9 @@ def test_apgd_step_depends_on_its_problem_only(problems_cell):
 # --------------------------------------------------------------------------- Anderson acceleration
 def anderson_work(pb, tol, rule, max_it=200000, period=None):
     """(iterations, converged, rule value, Work) of Anderson-accelerated Gauss-Seidel on a copy of pb."""
-    from cdsim.core import anderson
-
     wk = bs.Work(pb)
     tangential = wk.mu != 0.0
-    kw = {} if period is None else {"period": period}
-    aw = anderson.anderson_work(pb.n, pb.dim if tangential else 1, wk.v.shape[0], pb.dim, **kw)
+    aw = wk.anderson_work(period)
     it, conv, crit = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it, rule,
                                   1.0, tangential, anderson_work=aw)
     return it, conv, crit, wk

@@ -94,6 +94,12 @@ def anderson_work(capacity: int, nc: int, nb: int, d: int, period: int = PERIOD,
                         np.array([0, 0, 0, period, 0, start], np.int64), np.zeros(1))
 
 
+@jit
+def _nv(aw, v):
+    """Velocity components per body in aw's layout (d, or d plus the rotation's)."""
+    return (aw.v0.shape[0] - v.shape[1] * v.shape[1]) // v.shape[0]
+
+
 def fits(aw: AndersonWork | None, capacity: int, nc: int, nb: int, d: int) -> bool:
     """Whether aw is the work space anderson_work(capacity, nc, nb, d) would make (its layout depends on all)."""
     return (aw is not None and aw.x.shape[0] == capacity * nc
@@ -146,17 +152,17 @@ def begin(n, nc, P, v, w, cell, aw):
     aw.state[0] = 0
     aw.state[1] = 0
     aw.state[2] = 0
-    aw.state[4] = 0
     for k in range(n):
         for r in range(nc):
             aw.x[k * nc + r] = P[k, r]
             aw.p0[k * nc + r] = P[k, r]
-    nv = (aw.v0.shape[0] - v.shape[1] ** 2) // v.shape[0]
-    _bodies_to(v, w, cell.hdot_raw, nv, aw.v0)
+    _bodies_to(v, w, cell.hdot_raw, _nv(aw, v), aw.v0)
 
 
 @jit
 def _clip_cell(cell):
+    """hdot <- clip(hdot_raw) on the stress-controlled components only: what cellbody.absorb clips, so that the
+    bodies leave finish as a sweep's own updates leave them (cellbody.clip_cell_rate clips every component)."""
     for c in range(cell.comps.shape[0]):
         a = cell.comps[c, 0]
         e = cell.comps[c, 1]
@@ -172,8 +178,7 @@ def finish(dim, n, nc, C, v, w, inv_m, inv_I, cell, aw):
     if aw.state[4] == 0:
         return
     d = len(dim)
-    nv = (aw.v0.shape[0] - d * d) // v.shape[0]
-    _bodies_from(aw.v0, nv, v, w, cell.hdot_raw)
+    _bodies_from(aw.v0, _nv(aw, v), v, w, cell.hdot_raw)
     _clip_cell(cell)
     dP = np.zeros(d)
     pw = np.zeros(3)
@@ -248,7 +253,7 @@ def extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw):
     raw = cell.hdot_raw
     nb = v.shape[0]
     bsize = aw.v_prev.shape[0]
-    nv = (bsize - d * d) // nb
+    nv = _nv(aw, v)
     # pass 1: f = G(x) - x, the new columns dF, dG (overwriting the oldest when the history is full), and the new
     # column's dot products with the others and with f; x <- G(x)
     gr = np.zeros(m)   # the new Gram row
