@@ -4,6 +4,7 @@ the two solved alternately (medians of --repeats rounds after one untimed round)
 speed drifts affects both alike.
 
     python scripts/anderson_ab.py --state runs/genuine2d/genuine_2d_N10000_mu0.5_s1.h5 --tol 1e-3
+    python scripts/anderson_ab.py --state runs/genuine2d/genuine_2d_N100000_mu0.5_s1.h5 --tol 1e-3 --threads 2
     python scripts/anderson_ab.py --run runs/yade_aa/q1e-4_s1 --case ../shared/peers/yade2d/shear2d.toml \\
         --set simulation.seed=1 --tol 1e-4 --max-it 10000
 
@@ -41,16 +42,28 @@ def problems(a):
     return bs.capture_problems(case, st, 2 * a.problems - 1, every=2)
 
 
-def solve(pb, accelerate, rule, tol, max_it, period=None):
+def solve(pb, accelerate, rule, tol, max_it, period=None, threads=1):
+    """(sweeps, wall seconds, residual) of one solve of a copy of pb; threads > 1: the strip-parallel solve (as
+    the Stepper's solver.threads, the strip ordering included in the time)."""
+    import numba
+
     from cdsim import bench_speed as bs
     from cdsim import phases
+    from cdsim.core.sweep import strip_blocks
 
     wk = bs.Work(pb)
     tangential = wk.mu != 0.0
     aw = wk.anderson_work(period) if accelerate else None
+    numba.set_num_threads(threads)
     t0 = time.perf_counter()
+    kw = {}
+    if threads > 1:
+        perm = np.zeros(pb.n, np.int64)
+        bstart = np.zeros(threads + 2, np.int64)
+        strip_blocks(pb.n, wk.C.i, wk.C.j, pb.s, threads, perm, bstart)
+        kw = {"order": perm, "blocks": (bstart, threads, np.zeros((threads, 4)))}
     it, conv, _ = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 2, max_it, rule,
-                               1.0, tangential, anderson_work=aw)
+                               1.0, tangential, anderson_work=aw, **kw)
     return it, time.perf_counter() - t0, wk.residual()
 
 
@@ -69,6 +82,7 @@ def main(argv=None) -> int:
     ap.add_argument("--problems", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--period", type=int, default=None, help="sweeps per extrapolation (default anderson.PERIOD)")
+    ap.add_argument("--threads", type=int, default=1, help="2: the strip-parallel solve (solver.threads)")
     a = ap.parse_args(argv)
     if a.run is not None and a.case is None:
         ap.error("--run needs --case")
@@ -78,12 +92,13 @@ def main(argv=None) -> int:
     for rnd in range(a.repeats + 1):
         for pb in pbs:
             for accelerate in (False, True):
-                it, t, res = solve(pb, accelerate, rule, a.tol, a.max_it, a.period)
+                it, t, res = solve(pb, accelerate, rule, a.tol, a.max_it, a.period, a.threads)
                 if rnd > 0:   # round 0 loads the compiled solves (numba's cache)
                     for lst, x in zip(out[accelerate], (it, t, res), strict=True):
                         lst.append(x)
     (ig, tg, rg), (ia, ta, ra) = out[False], out[True]
-    print(f"{len(pbs)} problem(s), {pbs[0].n} contacts, {a.rule} {a.tol:g}: plain {np.median(ig):.0f} sweeps "
+    print(f"{len(pbs)} problem(s), {pbs[0].n} contacts, {a.rule} {a.tol:g}, {a.threads} thread(s): plain "
+          f"{np.median(ig):.0f} sweeps "
           f"{np.median(tg) * 1e3:.1f} ms (residual {np.median(rg):.2e}); anderson {np.median(ia):.0f} sweeps "
           f"{np.median(ta) * 1e3:.1f} ms ({np.median(ra):.2e}); speed-up {np.sum(tg) / np.sum(ta):.2f}, sweeps "
           f"{np.sum(ig) / np.sum(ia):.2f}")

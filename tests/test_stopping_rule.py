@@ -316,13 +316,29 @@ def test_apgd_step_depends_on_its_problem_only(problems_cell):
 
 
 # --------------------------------------------------------------------------- Anderson acceleration
-def anderson_work(pb, tol, rule, max_it=200000, period=None):
-    """(iterations, converged, rule value, Work) of Anderson-accelerated Gauss-Seidel on a copy of pb."""
+def anderson_work(pb, tol, rule, max_it=200000, period=None, threads=1):
+    """(iterations, converged, rule value, Work) of Anderson-accelerated Gauss-Seidel on a copy of pb; threads 2:
+    the strip-parallel solve (sweep.sweep_blocks, anderson.extrapolate_blocks)."""
+    import numba
+
+    from cdsim.core.sweep import strip_blocks
+
     wk = bs.Work(pb)
     tangential = wk.mu != 0.0
     aw = wk.anderson_work(period)
-    it, conv, crit = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it, rule,
-                                  1.0, tangential, anderson_work=aw)
+    kw = {}
+    if threads > 1:
+        perm = np.zeros(pb.n, np.int64)
+        bstart = np.zeros(threads + 2, np.int64)
+        strip_blocks(pb.n, wk.C.i, wk.C.j, pb.s, threads, perm, bstart)
+        assert 0 < bstart[threads] < pb.n    # the strips hold contacts
+        kw = {"order": perm, "blocks": (bstart, threads, np.zeros((threads, 4)))}
+        numba.set_num_threads(threads)
+    try:
+        it, conv, crit = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, max_it,
+                                      rule, 1.0, tangential, anderson_work=aw, **kw)
+    finally:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     return it, conv, crit, wk
 
 
@@ -340,21 +356,23 @@ def test_anderson_reaches_the_qp_solution(problems, n):
         assert np.linalg.norm(wk.C.P[:, 0] - r_qp) <= 1e-8 * np.linalg.norm(r_qp)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_anderson_keeps_velocities_and_impulses_consistent(problems_cell, dim):
+def test_anderson_keeps_velocities_and_impulses_consistent(problems_cell, dim, threads):
     """The extrapolation moves the bodies with the impulses' coefficients (velocities are affine in P) and the
     solve ends by recomputing them from the start-of-solve bodies and the total impulse change (anderson.finish):
     after an accelerated solve (5000 sweeps at most) the grains' velocities, spins and the cell's rate equal those
     obtained by applying its final impulses to the warm-start bodies (apgd.put_on_bodies) to round-off (measured:
     exactly; plain Gauss-Seidel 3e-15 to 9e-14 relative; the extrapolated velocities alone drift by 1e-12 to
-    1e-10). The impulses are admissible (P_n >= 0, |P_t| <= mu P_n): the projection after the extrapolation."""
+    1e-10). The impulses are admissible (P_n >= 0, |P_t| <= mu P_n): the projection after the extrapolation.
+    Two threads: the strip-parallel extrapolation (anderson.extrapolate_blocks) keeps the same consistency."""
     from cdsim.core.apgd import put_on_bodies
     from cdsim.core.contact import DIM
     from cdsim.core.sweep import RULE_QUAD
 
     for mu in (0.0, 0.5):
         for pb in problems_cell[dim, mu]:
-            it, conv, crit, wk = anderson_work(pb, 1e-6, RULE_QUAD, max_it=5000)
+            it, conv, crit, wk = anderson_work(pb, 1e-6, RULE_QUAD, max_it=5000, threads=threads)
             assert it > 50
             ref = bs.Work(pb)
             put_on_bodies(DIM[dim], pb.n, ref.C, wk.C.P[:pb.n].copy(), ref.v, ref.w, pb.inv_m, pb.inv_I, ref.cell)
@@ -368,21 +386,96 @@ def test_anderson_keeps_velocities_and_impulses_consistent(problems_cell, dim):
             assert (np.linalg.norm(P[:, 1:], axis=1) <= mu * P[:, 0] * (1 + 1e-12) + 1e-300).all()
 
 
+@pytest.mark.parametrize("parallel", [False, True])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_anderson_reaches_the_residual_it_claims_and_the_gauss_seidel_solution(problems_cell, dim):
+def test_anderson_extrapolation_moves_the_bodies_with_the_impulses(problems_cell, dim, parallel):
+    """Right after each extrapolation (before finish recomputes them) the bodies equal those obtained by applying
+    the extrapolated impulses to the warm-start bodies (1e-9 relative: the extrapolated velocities drift by
+    1e-12 to 1e-10, module docstring), serial (anderson.extrapolate) and strip-parallel (extrapolate_blocks: the
+    cell's copies merged, the projection's changes applied strip by strip), frictional, the sigma_yy-controlled
+    cell in the sweep. Without the cell the strip sweep is exact Gauss-Seidel over the strip order, so the
+    parallel extrapolation differs from the serial one only in the order of its sums: the same impulses to 1e-9."""
+    import numba
+
+    from cdsim.core import anderson, sweep
+    from cdsim.core.apgd import put_on_bodies
+    from cdsim.core.contact import DIM
+
+    pb = problems_cell[dim, 0.5][0]
+    dm = DIM[dim]
+    runs = {}
+    for cell_off in (False, True):
+        wk = bs.Work(pb, cell_off=cell_off)
+        aw = wk.anderson_work()
+        nc = dim
+        perm = np.zeros(pb.n, np.int64)
+        bstart = np.zeros(4, np.int64)
+        sweep.strip_blocks(pb.n, wk.C.i, wk.C.j, pb.s, 2, perm, bstart)
+        numba.set_num_threads(2)
+        try:
+            anderson.begin(pb.n, nc, wk.C.P, wk.v, wk.w, wk.cell, aw)
+            done = 0
+            for k in range(1, 41):
+                if parallel:
+                    sweep.sweep_blocks(dm, None, bstart, 2, np.zeros((2, 4)), perm, wk.C, wk.v, wk.w, pb.inv_m,
+                                       pb.inv_I, wk.cell, wk.mu, 1.0, True)
+                else:
+                    sweep.sweep_with(dm, None, 0, pb.n, 1, perm, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell,
+                                     wk.mu, 1.0, True)
+                if k % 2 == 0:
+                    if parallel:
+                        moved = anderson.extrapolate_blocks(dm, pb.n, nc, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I,
+                                                            wk.cell, wk.mu, aw, perm, bstart, 2)
+                    else:
+                        moved = anderson.extrapolate(dm, pb.n, nc, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell,
+                                                     wk.mu, aw)
+                    if moved:
+                        done += 1
+                        ref = bs.Work(pb, cell_off=cell_off)
+                        put_on_bodies(dm, pb.n, ref.C, wk.C.P[:pb.n].copy(), ref.v, ref.w, pb.inv_m, pb.inv_I,
+                                      ref.cell)
+                        vs = np.abs(ref.v).max()
+                        assert np.abs(wk.v - ref.v).max() <= 1e-9 * vs, k
+                        assert np.abs(wk.w - ref.w).max() <= 1e-9 * max(np.abs(ref.w).max(), vs / 1e-3), k
+                        assert np.abs(wk.cell.hdot - ref.cell.hdot).max() <= 1e-9 * max(np.abs(ref.cell.hdot).max(),
+                                                                                      1e-300), k
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        assert done >= 10
+        runs[cell_off] = wk.C.P[:pb.n].copy()
+    if parallel:
+        serial = bs.Work(pb, cell_off=True)
+        aw = serial.anderson_work()
+        perm = np.zeros(pb.n, np.int64)
+        sweep.strip_blocks(pb.n, serial.C.i, serial.C.j, pb.s, 2, perm, np.zeros(4, np.int64))
+        anderson.begin(pb.n, dim, serial.C.P, serial.v, serial.w, serial.cell, aw)
+        for k in range(1, 41):
+            sweep.sweep_with(dm, None, 0, pb.n, 1, perm, serial.C, serial.v, serial.w, pb.inv_m, pb.inv_I,
+                             serial.cell, serial.mu, 1.0, True)
+            if k % 2 == 0:
+                anderson.extrapolate(dm, pb.n, dim, serial.C, serial.v, serial.w, pb.inv_m, pb.inv_I, serial.cell,
+                                     serial.mu, aw)
+        p = serial.C.P[:pb.n]
+        assert np.abs(runs[True] - p).max() <= 1e-9 * np.abs(p).max()
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_anderson_reaches_the_residual_it_claims_and_the_gauss_seidel_solution(problems_cell, dim, threads):
     """With the residual rule the accelerated solve stops below the tolerance, recomputed from the bodies (the
     rule is checked on the swept iterate, not on an extrapolation). Frictionless, converged: the same impulses as
     Gauss-Seidel (1e-7 relative) and the same cell rate. (Frictional 3D Gauss-Seidel stagnates near 1e-4, with
-    or without acceleration: the frictional tolerance is 1e-4, as for the plain rule above.)"""
+    or without acceleration: the frictional tolerance is 1e-4, as for the plain rule above.) Two threads: the
+    strip-parallel solve and extrapolation, the same claims (the fixed point is the same)."""
     from cdsim.core.sweep import RULE_RESIDUAL
 
     for mu in (0.0, 0.5):
         for pb in problems_cell[dim, mu]:
             tol = 1e-5 if mu == 0.0 else 1e-4
-            it, conv, res, wk = anderson_work(pb, tol, RULE_RESIDUAL, max_it=100000)
+            it, conv, res, wk = anderson_work(pb, tol, RULE_RESIDUAL, max_it=100000, threads=threads)
             assert conv and res < tol and abs(_residual(pb, wk) - res) <= 1e-12
             if mu == 0.0:
-                _, ca, _, wa = anderson_work(pb, 1e-11, RULE_RESIDUAL)
+                _, ca, _, wa = anderson_work(pb, 1e-11, RULE_RESIDUAL, threads=threads)
                 _, cg, _, wg = gs_work(pb, 1e-10, RULE_ERROR)
                 assert ca and cg
                 p = wg.C.P[:, 0]

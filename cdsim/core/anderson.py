@@ -31,6 +31,12 @@ any extrapolation, as without acceleration; the change rules measure ||G(x) - x|
 extrapolated point, the fixed-point residual there. The error rule's estimate assumes Gauss-Seidel's own
 decay of the change and is not offered with it (config.Solver).
 
+On solver.threads > 1 (the strip-parallel solve, sweep.sweep_blocks) the extrapolation runs in parallel too
+(extrapolate_blocks): its first pass and the bodies' extrapolation in fixed chunks, their dot products summed in
+chunk order, and the projection's changes applied strip by strip as a sweep applies its updates, each strip
+with its own copy of the cell. The serial extrapolation had cost what the parallel sweeps saved on 10^5 disks
+with friction (docs/solver.md).
+
 The least-squares problem is solved by its m x m normal equations (the Gram matrix of dF, updated by one row
 per block) with a Tikhonov term 1e-10 of its mean diagonal: m <= 10 here, so a Cholesky factorisation written out is
 cheaper than a library call and needs no LAPACK.
@@ -39,9 +45,10 @@ cheaper than a library call and needs no LAPACK.
 import math
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
-from cdsim.core import cellbody, jit
+from cdsim.core import cellbody, jit, pjit
 from cdsim.core.bodies import friction_of
 from cdsim.core.contact import apply_impulse
 
@@ -160,17 +167,6 @@ def begin(n, nc, P, v, w, cell, aw):
 
 
 @jit
-def _clip_cell(cell):
-    """hdot <- clip(hdot_raw) on the stress-controlled components only: what cellbody.absorb clips, so that the
-    bodies leave finish as a sweep's own updates leave them (cellbody.clip_cell_rate clips every component)."""
-    for c in range(cell.comps.shape[0]):
-        a = cell.comps[c, 0]
-        e = cell.comps[c, 1]
-        lim = cell.bound[a, e]
-        cell.hdot[a, e] = min(max(cell.hdot_raw[a, e], -lim), lim)
-
-
-@jit
 def finish(dim, n, nc, C, v, w, inv_m, inv_I, cell, aw):
     """End a solve that extrapolated: the bodies <- their state at the start of the acceleration plus the total
     impulse change P - p0 since, applied contact by contact (apply_impulse, absorb), as Gauss-Seidel's own
@@ -179,7 +175,7 @@ def finish(dim, n, nc, C, v, w, inv_m, inv_I, cell, aw):
         return
     d = len(dim)
     _bodies_from(aw.v0, _nv(aw, v), v, w, cell.hdot_raw)
-    _clip_cell(cell)
+    cellbody.clip_stress_controlled(cell)
     dP = np.zeros(d)
     pw = np.zeros(3)
     cell_on = cell.comps.shape[0] > 0
@@ -231,37 +227,31 @@ def _solve_gram(aw, filled):
     return True
 
 
+#: layout of the first pass's sums (_history_pass): the new Gram row (DEPTH), dF' f (DEPTH), ||f||^2, dF_new'
+#: dF_new, f' dF_new
+NSUM = 2 * DEPTH + 3
+
+
 @jit
-def extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw):
-    """After a block of sweeps (C.P = G(x)): update the history and, unless the block's change grew (restart),
-    replace P by the projected extrapolation and the bodies by theirs (module docstring). Two passes over the
-    contacts (at 10^5 contacts the history no longer fits in cache: an extrapolation is bound by memory
-    traffic), two over the bodies. Mutates C.P, v, w, cell.hdot(_raw) and aw. Returns 1 if it extrapolated, 0
-    if not."""
-    P = C.P
-    d = len(dim)
+def _history_pass(k0, k1, nc, P, aw, sums):
+    """The first pass over contacts k0 <= k < k1 after a block of sweeps (C.P = G(x)): f = G(x) - x, the new
+    columns dF, dG (overwriting the oldest when the history is full), x <- G(x); sums (NSUM,) <- this range's
+    part of the new column's dot products with the others and with f (the layout of NSUM). Mutates aw's
+    history rows, f_prev, g_prev, x."""
     m = aw.d_f.shape[0]
     filled = aw.state[0]
     c = aw.state[1]
-    have_prev = aw.state[2] == 1
     dF = aw.d_f
     dG = aw.d_g
-    dV = aw.d_v
     x = aw.x
     fp = aw.f_prev
     gp = aw.g_prev
-    raw = cell.hdot_raw
-    nb = v.shape[0]
-    bsize = aw.v_prev.shape[0]
-    nv = _nv(aw, v)
-    # pass 1: f = G(x) - x, the new columns dF, dG (overwriting the oldest when the history is full), and the new
-    # column's dot products with the others and with f; x <- G(x)
     gr = np.zeros(m)   # the new Gram row
     rh = np.zeros(m)   # dF' f
     f2 = 0.0
     cc = 0.0
     cf = 0.0
-    for k in range(n):
+    for k in range(k0, k1):
         for r in range(nc):
             q = k * nc + r
             g = P[k, r]
@@ -279,40 +269,64 @@ def extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw):
             fp[q] = f
             gp[q] = g
             x[q] = g
-    # the bodies' new column: dV <- state - v_prev, v_prev <- state (the state written into dV's row first)
-    row = dV[c]
+    for j in range(m):
+        sums[j] = gr[j]
+        sums[m + j] = rh[j]
+    sums[2 * m] = f2
+    sums[2 * m + 1] = cc
+    sums[2 * m + 2] = cf
+
+
+@jit
+def _close_history(v, w, raw, aw, sums):
+    """After the first pass (sums: its totals): the bodies' new column (dV <- state - v_prev, v_prev <- state),
+    the restart test, the Gram matrix's new row and gamma (in aw.rhs). Returns the number of columns to combine,
+    0 for no extrapolation (the first block, a restart, or a failed factorisation). Mutates aw."""
+    m = aw.d_f.shape[0]
+    filled = aw.state[0]
+    c = aw.state[1]
+    have_prev = aw.state[2] == 1
+    row = aw.d_v[c]
     vp = aw.v_prev
-    _bodies_to(v, w, raw, nv, row)
-    for q in range(bsize):
+    _bodies_to(v, w, raw, _nv(aw, v), row)   # the state written into dV's row first
+    for q in range(vp.shape[0]):
         b = row[q]
         row[q] = b - vp[q]
         vp[q] = b
-    fn = math.sqrt(f2)
+    fn = math.sqrt(sums[2 * m])
     restart = have_prev and fn > aw.fnorm[0]
     aw.fnorm[0] = fn
     if not have_prev or restart:
         # no difference to form (the first block), or the model failed: drop the history; this block (x = P,
-        # set above) starts a new one
+        # set by the first pass) starts a new one
         aw.state[0] = 0
         aw.state[1] = 0
         aw.state[2] = 1
         return 0
     if filled < m:
         filled += 1
-    gr[c] = cc
-    rh[c] = cf
+    sums[c] = sums[2 * m + 1]
+    sums[m + c] = sums[2 * m + 2]
     for j in range(filled):
-        aw.gram[c, j] = gr[j]
-        aw.gram[j, c] = gr[j]
-        aw.rhs[j] = rh[j]
+        aw.gram[c, j] = sums[j]
+        aw.gram[j, c] = sums[j]
+        aw.rhs[j] = sums[m + j]
     aw.state[0] = filled
     aw.state[1] = (c + 1) % m
-    gamma = aw.rhs
     if not _solve_gram(aw, filled):
         return 0
     aw.state[4] += 1
-    # bodies: state <- state(G(x)) - dV gamma (the cell through hdot_raw, clipped to its bound after)
-    for b in range(nb):
+    return filled
+
+
+@jit
+def _extrapolate_bodies(b0, b1, filled, v, w, aw):
+    """Bodies b0 <= b < b1: state <- state(G(x)) - dV gamma (gamma in aw.rhs). Mutates v, w."""
+    d = v.shape[1]
+    nv = _nv(aw, v)
+    dV = aw.d_v
+    gamma = aw.rhs
+    for b in range(b0, b1):
         o = b * nv
         for r in range(nv):
             s = 0.0
@@ -324,21 +338,42 @@ def extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw):
                 w[b, 2] -= s
             else:
                 w[b, r - d] -= s
+
+
+@jit
+def _extrapolate_cell(filled, o, cell, aw):
+    """The cell's rate: hdot_raw <- hdot_raw(G(x)) - dV gamma (its entries from o on in aw's body layout),
+    clipped to its bound after. Mutates cell.hdot(_raw)."""
+    d = cell.hdot.shape[0]
+    dV = aw.d_v
+    gamma = aw.rhs
+    raw = cell.hdot_raw
+    for a in range(d):
+        for e in range(d):
+            s = 0.0
+            for j in range(filled):
+                s += gamma[j] * dV[j, o + a * d + e]
+            raw[a, e] -= s
+    cellbody.clip_stress_controlled(cell)
+
+
+@jit
+def _project_pass(dim, q0, q1, perm, nc, filled, C, v, w, inv_m, inv_I, cell, mu, aw):
+    """Contacts k = perm[q] (q when perm is empty) for q0 <= q < q1: x <- G(x) - dG gamma (x holds G(x)),
+    projected on P_n >= 0, |P_t| <= mu P_n (the set the Gauss-Seidel update keeps); P <- x; what the projection
+    changed is applied to the bodies and the cell, contact by contact (apply_impulse, absorb). One call per
+    range (a call per contact cost 6x the pass). Mutates C.P, aw.x, v, w, cell."""
+    x = aw.x
+    dG = aw.d_g
+    gamma = aw.rhs
+    P = C.P
+    d = len(dim)
     cell_on = cell.comps.shape[0] > 0
-    if cell_on:
-        o = nb * nv
-        for a in range(d):
-            for e in range(d):
-                s = 0.0
-                for j in range(filled):
-                    s += gamma[j] * dV[j, o + a * d + e]
-                raw[a, e] -= s
-        _clip_cell(cell)
-    # pass 2, contacts: x <- G(x) - dG gamma (x holds G(x)), projected on P_n >= 0, |P_t| <= mu P_n (the set the
-    # Gauss-Seidel update keeps); P <- x; what the projection changed is applied to the bodies
+    use_perm = perm.shape[0] > 0
     dP = np.zeros(d)
     pw = np.zeros(3)
-    for k in range(n):
+    for q in range(q0, q1):
+        k = perm[q] if use_perm else q
         o = k * nc
         for r in range(nc):
             s = x[o + r]
@@ -367,4 +402,68 @@ def extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw):
             apply_impulse(dim, C, k, dP, v, w, inv_m, inv_I, pw)
             if cell_on:
                 cellbody.absorb(cell, C.J, k, pw[0], pw[1], pw[2])
+
+
+@jit
+def extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw):
+    """After a block of sweeps (C.P = G(x)): update the history and, unless the block's change grew (restart),
+    replace P by the projected extrapolation and the bodies by theirs (module docstring). Two passes over the
+    contacts (_history_pass, _project_pass; at 10^5 contacts the history no longer fits in cache: an
+    extrapolation is bound by memory traffic), two over the bodies. Mutates C.P, v, w, cell.hdot(_raw) and aw.
+    Returns 1 if it extrapolated, 0 if not. The serial form; extrapolate_blocks is the strip-parallel one."""
+    sums = np.zeros(NSUM)
+    _history_pass(0, n, nc, C.P, aw, sums)
+    filled = _close_history(v, w, cell.hdot_raw, aw, sums)
+    if filled == 0:
+        return 0
+    _extrapolate_bodies(0, v.shape[0], filled, v, w, aw)
+    cell_on = cell.comps.shape[0] > 0
+    if cell_on:
+        _extrapolate_cell(filled, v.shape[0] * _nv(aw, v), cell, aw)
+    _project_pass(dim, 0, n, np.zeros(0, np.int64), nc, filled, C, v, w, inv_m, inv_I, cell, mu, aw)
+    return 1
+
+
+#: the first pass and the bodies' extrapolation of extrapolate_blocks run in this many chunks per strip: fixed
+#: chunk bounds, so that its sums, and the iterates, are the same for every run at a given thread count
+CHUNKS_PER_STRIP = 4
+
+
+@pjit
+def extrapolate_blocks(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, aw, perm, bstart, nblocks):
+    """extrapolate on nblocks threads, for the strip-parallel solve (sweep.sweep_blocks; perm, bstart: its strip
+    blocks). The first pass and the bodies' extrapolation in fixed chunks of the contacts and the bodies
+    (prange), their sums added in chunk order; the projection pass block by block as a sweep (the contacts of a
+    strip move only its grains; the interface contacts serially after), each strip with its own copy of the
+    cell (cellbody.strip_copies, summed after the strips). Not the serial iterates (another summation order
+    of the dot products, and the cell's Jacobi across strips), the same method. Mutates as extrapolate; returns
+    as extrapolate."""
+    nchunk = CHUNKS_PER_STRIP * nblocks
+    part = np.zeros((nchunk, NSUM))
+    for b in numba.prange(nchunk):
+        _history_pass(n * b // nchunk, n * (b + 1) // nchunk, nc, C.P, aw, part[b])
+    sums = np.zeros(NSUM)
+    for b in range(nchunk):   # fixed order: deterministic
+        for q in range(NSUM):
+            sums[q] += part[b, q]
+    filled = _close_history(v, w, cell.hdot_raw, aw, sums)
+    if filled == 0:
+        return 0
+    nb = v.shape[0]
+    for b in numba.prange(nchunk):
+        _extrapolate_bodies(nb * b // nchunk, nb * (b + 1) // nchunk, filled, v, w, aw)
+    cell_on = cell.comps.shape[0] > 0
+    if cell_on:
+        _extrapolate_cell(filled, nb * _nv(aw, v), cell, aw)
+    raw0, hd_b, raw_b = cellbody.strip_copies(cell, nblocks)
+    for b in numba.prange(nblocks):
+        if cell_on:
+            _project_pass(dim, bstart[b], bstart[b + 1], perm, nc, filled, C, v, w, inv_m, inv_I,
+                          cellbody.strip_copy(cell, hd_b, raw_b, b), mu, aw)
+        else:
+            _project_pass(dim, bstart[b], bstart[b + 1], perm, nc, filled, C, v, w, inv_m, inv_I, cell, mu, aw)
+    if cell_on:
+        cellbody.merge_strip_copies(cell, raw0, raw_b, nblocks)
+    _project_pass(dim, bstart[nblocks], bstart[nblocks + 1], perm, nc, filled, C, v, w, inv_m, inv_I, cell, mu,
+                  aw)
     return 1

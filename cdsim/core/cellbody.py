@@ -83,6 +83,58 @@ def absorb(cell, J, k, p0, p1, p2):
         cell.hdot[a, b] = min(max(r, -lim), lim)
 
 
+#: spacing of the strips' copies of the cell in strip_copies, in d x d matrices: >= 128 bytes (two cache lines, so
+#: that no two strips' copies share a line, and the adjacent-line prefetcher does not couple them either)
+COPY_STRIDE = 5
+
+
+@jit
+def strip_copies(cell, nblocks):
+    """Work space of a block-parallel pass that moves the cell (sweep.sweep_blocks, anderson.extrapolate_blocks):
+    (raw0, hd_b, raw_b), raw0 the start-of-pass hdot_raw and, only when the cell has stress-controlled
+    components, one copy of (hdot, hdot_raw) per strip b at index b * COPY_STRIDE (strip_copy). Each strip moves
+    its own copy (every contact of a strip writes it: absorb), merge_strip_copies sums them."""
+    cell_on = cell.comps.shape[0] > 0
+    d = cell.hdot.shape[0]
+    nc = nblocks if cell_on else 0
+    raw0 = cell.hdot_raw.copy() if cell_on else cell.hdot_raw
+    hd_b = np.empty((nc * COPY_STRIDE, d, d))
+    raw_b = np.empty((nc * COPY_STRIDE, d, d))
+    for b in range(nc):
+        hd_b[b * COPY_STRIDE] = cell.hdot
+        raw_b[b * COPY_STRIDE] = raw0
+    return raw0, hd_b, raw_b
+
+
+@jit
+def strip_copy(cell, hd_b, raw_b, b):
+    """Strip b's copy of the cell (strip_copies): a CellBody on its rows of hd_b, raw_b."""
+    return CellBody(hd_b[b * COPY_STRIDE], raw_b[b * COPY_STRIDE], cell.bound, cell.comps, cell.mask, cell.inv_mh)
+
+
+@jit
+def merge_strip_copies(cell, raw0, raw_b, nblocks):
+    """hdot_raw += the strips' changes of their copies (strip_copies), summed in strip order (deterministic for a
+    given number of strips), then clip_stress_controlled. Mutates cell.hdot(_raw)."""
+    for b in range(nblocks):
+        for c in range(cell.comps.shape[0]):
+            a = cell.comps[c, 0]
+            e = cell.comps[c, 1]
+            cell.hdot_raw[a, e] += raw_b[b * COPY_STRIDE, a, e] - raw0[a, e]
+    clip_stress_controlled(cell)
+
+
+@jit
+def clip_stress_controlled(cell):
+    """hdot <- clip(hdot_raw) on the stress-controlled components only, what absorb clips (clip_cell_rate clips
+    every component). Mutates cell.hdot."""
+    for c in range(cell.comps.shape[0]):
+        a = cell.comps[c, 0]
+        e = cell.comps[c, 1]
+        lim = cell.bound[a, e]
+        cell.hdot[a, e] = min(max(cell.hdot_raw[a, e], -lim), lim)
+
+
 @jit
 def clip_cell_rate(hdot, hdot_raw, hbound):
     """hdot <- clip(hdot_raw, -hbound, hbound) componentwise (upper triangle). Returns True if any bound binds."""

@@ -38,9 +38,9 @@ from numba.extending import overload
 from cdsim.core import cellbody, jit, pjit
 from cdsim.core.anderson import begin as anderson_begin
 from cdsim.core.anderson import extrapolate as anderson_extrapolate
+from cdsim.core.anderson import extrapolate_blocks as anderson_extrapolate_blocks
 from cdsim.core.anderson import finish as anderson_finish
 from cdsim.core.bodies import axis_inv_mass, friction_of
-from cdsim.core.cellbody import CellBody
 from cdsim.core.contact import (
     local_solve,
     normal_update,
@@ -347,11 +347,6 @@ def error_estimate(change, k, n, P):
     return k * c / ((beta - 1.0) * norm)
 
 
-#: spacing of the strips' cell copies in sweep_blocks, in d x d matrices: >= 128 bytes (two cache lines, so
-#: that the adjacent-line prefetcher does not couple them either)
-CELL_COPY_STRIDE = 5
-
-
 @pjit
 def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, inv_I, cell, mu, relax, tangential):
     """One block-parallel sweep: the strip blocks of strip_blocks swept concurrently (prange), then the
@@ -367,21 +362,11 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
     given thread count); the interface contacts then see the summed cell. Not the serial iterates, the same
     fixed point."""
     cell_on = cell.comps.shape[0] > 0
-    d = cell.hdot.shape[0]
     # the strips' copies of the cell, only when it is a body of the sweep (no allocation per sweep otherwise)
-    nc = nblocks if cell_on else 0
-    raw0 = cell.hdot_raw.copy() if cell_on else cell.hdot_raw
-    # every contact of a strip writes its copy (cellbody.absorb): copies CELL_COPY_STRIDE matrices apart, so that
-    # no two strips' copies share a cache line (adjacent d x d copies would: 32 or 72 bytes each)
-    hd_b = np.empty((nc * CELL_COPY_STRIDE, d, d))
-    raw_b = np.empty((nc * CELL_COPY_STRIDE, d, d))
-    for b in range(nc):
-        hd_b[b * CELL_COPY_STRIDE] = cell.hdot
-        raw_b[b * CELL_COPY_STRIDE] = raw0
+    raw0, hd_b, raw_b = cellbody.strip_copies(cell, nblocks)
     for b in numba.prange(nblocks):
         if cell_on:
-            cb = CellBody(hd_b[b * CELL_COPY_STRIDE], raw_b[b * CELL_COPY_STRIDE], cell.bound, cell.comps, cell.mask,
-                          cell.inv_mh)
+            cb = cellbody.strip_copy(cell, hd_b, raw_b, b)
             r0, r1, r2, r3 = sweep_with(dim, reference, bstart[b], bstart[b + 1], 1, perm, C, v, w, inv_m, inv_I,
                                         cb, mu, relax, tangential)
         else:
@@ -392,16 +377,7 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
         part[b, 2] = r2
         part[b, 3] = r3
     if cell_on:
-        for b in range(nblocks):  # fixed order: deterministic
-            for c in range(cell.comps.shape[0]):
-                a = cell.comps[c, 0]
-                e = cell.comps[c, 1]
-                cell.hdot_raw[a, e] += raw_b[b * CELL_COPY_STRIDE, a, e] - raw0[a, e]
-        for c in range(cell.comps.shape[0]):
-            a = cell.comps[c, 0]
-            e = cell.comps[c, 1]
-            lim = cell.bound[a, e]
-            cell.hdot[a, e] = min(max(cell.hdot_raw[a, e], -lim), lim)
+        cellbody.merge_strip_copies(cell, raw0, raw_b, nblocks)
     dsq, dmax, sum_pn, n_pos = sweep_with(dim, reference, bstart[nblocks], bstart[nblocks + 1], 1, perm, C, v, w,
                                           inv_m, inv_I, cell, mu, relax, tangential)
     for b in range(nblocks):  # fixed order: deterministic
@@ -446,7 +422,7 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     anderson: None, or an anderson.AndersonWork: Anderson acceleration (cdsim/core/anderson.py): after
     anderson.state[5] plain sweeps, one extrapolation every anderson.state[3] sweeps that did not stop the solve
     (the rules are checked on the swept iterate first; not with RULE_ERROR, whose estimate assumes Gauss-Seidel's
-    own decay).
+    own decay); with bstart, the strip-parallel extrapolation (anderson.extrapolate_blocks).
     Returns (iterations, converged, the rule's last value).
     """
     it = 0
@@ -524,7 +500,11 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
             if it == start:
                 anderson_begin(n, nc, C.P, v, w, cell, anderson)
             elif (it - start) % period == 0:
-                anderson_extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, anderson)
+                if bstart is not None:
+                    anderson_extrapolate_blocks(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, anderson, perm, bstart,
+                                                nblocks)
+                else:
+                    anderson_extrapolate(dim, n, nc, C, v, w, inv_m, inv_I, cell, mu, anderson)
     if anderson is not None:
         anderson_finish(dim, n, nc, C, v, w, inv_m, inv_I, cell, anderson)
     # a solve that met its rule but not the bound by max_it counts as converged (the rule is what `converged`
