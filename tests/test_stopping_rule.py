@@ -459,6 +459,35 @@ def test_anderson_extrapolation_moves_the_bodies_with_the_impulses(problems_cell
         assert np.abs(runs[True] - p).max() <= 1e-9 * np.abs(p).max()
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_anderson_stopped_by_max_iterations_returns_a_swept_iterate(problems_cell, dim):
+    """A solve that runs into max_iterations ends on a sweep, not on an extrapolation (whose point no rule has
+    measured and whose contact laws can be far off: in the full-size mass_ratio_1000 hard case the solves at the
+    sweep cap had returned extrapolated points, one with an overlap of 3 % of <d>): the solve equals, bit for bit,
+    begin after START sweeps, one extrapolation after every PERIOD sweeps except after the last sweep, finish."""
+    from cdsim.core import anderson, sweep
+    from cdsim.core.contact import DIM
+
+    pb = problems_cell[dim, 0.5][0]
+    dm = DIM[dim]
+    for max_it in (30, 31):
+        it, conv, crit, got = anderson_work(pb, 0.0, sweep.RULE_QUAD, max_it=max_it)
+        assert it == max_it and not conv
+        ref = bs.Work(pb)
+        aw = ref.anderson_work()
+        e = np.zeros(0, np.int64)
+        for k in range(1, max_it + 1):
+            sweep.sweep_with(dm, None, 0, pb.n, 1, e, ref.C, ref.v, ref.w, pb.inv_m, pb.inv_I, ref.cell, ref.mu, 1.0,
+                             True)
+            if k == anderson.START:
+                anderson.begin(pb.n, dim, ref.C.P, ref.v, ref.w, ref.cell, aw)
+            elif k > anderson.START and (k - anderson.START) % anderson.PERIOD == 0 and k < max_it:
+                anderson.extrapolate(dm, pb.n, dim, ref.C, ref.v, ref.w, pb.inv_m, pb.inv_I, ref.cell, ref.mu, aw)
+        anderson.finish(dm, pb.n, dim, ref.C, ref.v, ref.w, pb.inv_m, pb.inv_I, ref.cell, aw)
+        assert np.array_equal(got.C.P[:pb.n], ref.C.P[:pb.n]) and np.array_equal(got.v, ref.v)
+        assert np.array_equal(got.cell.hdot, ref.cell.hdot)
+
+
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("dim", [2, 3])
 def test_anderson_reaches_the_residual_it_claims_and_the_gauss_seidel_solution(problems_cell, dim, threads):

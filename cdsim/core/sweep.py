@@ -496,7 +496,9 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
                     break
             else:
                 rule_met = False
-        if anderson is not None and it >= start:
+        # (not after the last sweep: a solve stopped by max_it returns a swept iterate, the one its rule and its
+        # residual were measured on, never an unswept extrapolation)
+        if anderson is not None and start <= it < max_it:
             if it == start:
                 anderson_begin(n, nc, C.P, v, w, cell, anderson)
             elif (it - start) % period == 0:
