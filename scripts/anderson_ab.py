@@ -7,6 +7,8 @@ speed drifts affects both alike.
     python scripts/anderson_ab.py --state runs/genuine2d/genuine_2d_N100000_mu0.5_s1.h5 --tol 1e-3 --threads 2
     python scripts/anderson_ab.py --run runs/yade_aa/q1e-4_s1 --case ../shared/peers/yade2d/shear2d.toml \\
         --set simulation.seed=1 --tol 1e-4 --max-it 10000
+    python scripts/anderson_ab.py --state runs/genuine3d/genuine_3d_N1000_mu0.5_s1.h5 --rule residual --tol 1e-4 \
+        --max-it 30000 --problems 2 --perturb 1e-8
 
 --state: a packing of scripts/genuine_packing.py (the problems of its shear continued); --run: a run folder
 (its checkpoint.h5) with the case that made it (--case, --set): the problems of that case's stage 1 continued
@@ -42,9 +44,10 @@ def problems(a):
     return bs.capture_problems(case, st, 2 * a.problems - 1, every=2)
 
 
-def solve(pb, accelerate, rule, tol, max_it, period=None, threads=1):
-    """(sweeps, wall seconds, residual) of one solve of a copy of pb; threads > 1: the strip-parallel solve (as
-    the Stepper's solver.threads, the strip ordering included in the time)."""
+def solve(pb, accelerate, rule, tol, max_it, period=None, threads=1, perturb=0.0, draw=0):
+    """(sweeps, wall seconds, residual, extrapolations) of one solve of a copy of pb; threads > 1: the
+    strip-parallel solve (as the Stepper's solver.threads, the strip ordering included in the time); perturb > 0
+    and draw > 0: the warm start's impulses multiplied by 1 + perturb * N(0, 1) (seed draw), applied to the bodies."""
     import numba
 
     from cdsim import bench_speed as bs
@@ -54,6 +57,13 @@ def solve(pb, accelerate, rule, tol, max_it, period=None, threads=1):
     wk = bs.Work(pb)
     tangential = wk.mu != 0.0
     aw = wk.anderson_work(period) if accelerate else None
+    if perturb > 0.0 and draw > 0:
+        from cdsim.core.apgd import put_on_bodies
+        from cdsim.core.contact import DIM
+
+        P = wk.C.P[:pb.n]
+        R = P * (1.0 + perturb * np.random.default_rng(draw).standard_normal(P.shape))
+        put_on_bodies(DIM[pb.dim], pb.n, wk.C, R, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell)
     numba.set_num_threads(threads)
     t0 = time.perf_counter()
     kw = {}
@@ -64,7 +74,7 @@ def solve(pb, accelerate, rule, tol, max_it, period=None, threads=1):
         kw = {"order": perm, "blocks": (bstart, threads, np.zeros((threads, 4)))}
     it, conv, _ = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 2, max_it, rule,
                                1.0, tangential, anderson_work=aw, **kw)
-    return it, time.perf_counter() - t0, wk.residual()
+    return it, time.perf_counter() - t0, wk.residual(), 0 if aw is None else int(aw.state[4])
 
 
 def main(argv=None) -> int:
@@ -83,20 +93,46 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--period", type=int, default=None, help="sweeps per extrapolation (default anderson.PERIOD)")
     ap.add_argument("--threads", type=int, default=1, help="2: the strip-parallel solve (solver.threads)")
+    ap.add_argument("--perturb", type=float, default=None,
+                    help="sweeps to the rule from --draws warm starts perturbed by this relative amount (no timing)")
+    ap.add_argument("--draws", type=int, default=6, help="with --perturb: the unperturbed start and draws - 1 others")
+    ap.add_argument("--sweeps", type=int, default=None,
+                    help="exactly this many sweeps (the rule switched off): the cost of one extrapolation, in sweeps")
     a = ap.parse_args(argv)
     if a.run is not None and a.case is None:
         ap.error("--run needs --case")
     pbs = problems(a)
     rule = RULES[a.rule]
-    out = {False: ([], [], []), True: ([], [], [])}
+    if a.perturb is not None:
+        # how stable a sweep count is: the same problem from warm starts that differ by round-off-sized amounts
+        for k, pb in enumerate(pbs):
+            for accelerate in (False, True):
+                its = []
+                for draw in range(a.draws):
+                    it = solve(pb, accelerate, rule, a.tol, a.max_it, a.period, a.threads, a.perturb, draw)[0]
+                    its.append(int(it) if it < a.max_it else -int(it))
+                print(f"problem {k}, {pb.n} contacts, {a.rule} {a.tol:g}, perturbed {a.perturb:g}: "
+                      f"{'anderson' if accelerate else 'plain'} sweeps {its} (negative: at --max-it), "
+                      f"median {np.median(np.abs(its)):.0f}", flush=True)
+        return 0
+    tol, max_it = (0.0, a.sweeps) if a.sweeps else (a.tol, a.max_it)
+    out = {False: ([], [], [], []), True: ([], [], [], [])}
     for rnd in range(a.repeats + 1):
         for pb in pbs:
             for accelerate in (False, True):
-                it, t, res = solve(pb, accelerate, rule, a.tol, a.max_it, a.period, a.threads)
+                got = solve(pb, accelerate, rule, tol, max_it, a.period, a.threads)
                 if rnd > 0:   # round 0 loads the compiled solves (numba's cache)
-                    for lst, x in zip(out[accelerate], (it, t, res), strict=True):
+                    for lst, x in zip(out[accelerate], got, strict=True):
                         lst.append(x)
-    (ig, tg, rg), (ia, ta, ra) = out[False], out[True]
+    (ig, tg, rg, _), (ia, ta, ra, na) = out[False], out[True]
+    if a.sweeps:
+        # per problem: (accelerated - plain time) / extrapolations, against the plain time per sweep
+        tp, tq = np.median(tg), np.median(ta)
+        ne = np.median(na)
+        print(f"{len(pbs)} problem(s), {pbs[0].n} contacts, {a.sweeps} sweeps, {a.threads} thread(s): plain "
+              f"{tp / a.sweeps * 1e3:.2f} ms per sweep; {ne:.0f} extrapolations of {(tq - tp) / ne * 1e3:.2f} ms = "
+              f"{(tq - tp) / ne / (tp / a.sweeps):.2f} sweeps each")
+        return 0
     print(f"{len(pbs)} problem(s), {pbs[0].n} contacts, {a.rule} {a.tol:g}, {a.threads} thread(s): plain "
           f"{np.median(ig):.0f} sweeps "
           f"{np.median(tg) * 1e3:.1f} ms (residual {np.median(rg):.2e}); anderson {np.median(ia):.0f} sweeps "
