@@ -403,59 +403,54 @@ def test_anderson_extrapolation_moves_the_bodies_with_the_impulses(problems_cell
 
     pb = problems_cell[dim, 0.5][0]
     dm = DIM[dim]
-    runs = {}
-    for cell_off in (False, True):
+
+    def accelerated(par, cell_off, check):
+        """40 sweeps over the strip order (par: strip-parallel sweeps and extrapolations), an extrapolation
+        after every second; check(wk) after each one that moved. Returns (impulses, extrapolations)."""
         wk = bs.Work(pb, cell_off=cell_off)
         aw = wk.anderson_work()
-        nc = dim
         perm = np.zeros(pb.n, np.int64)
         bstart = np.zeros(4, np.int64)
         sweep.strip_blocks(pb.n, wk.C.i, wk.C.j, pb.s, 2, perm, bstart)
         numba.set_num_threads(2)
         try:
-            anderson.begin(pb.n, nc, wk.C.P, wk.v, wk.w, wk.cell, aw)
+            anderson.begin(pb.n, dim, wk.C.P, wk.v, wk.w, wk.cell, aw)
             done = 0
             for k in range(1, 41):
-                if parallel:
+                if par:
                     sweep.sweep_blocks(dm, None, bstart, 2, np.zeros((2, 4)), perm, wk.C, wk.v, wk.w, pb.inv_m,
                                        pb.inv_I, wk.cell, wk.mu, 1.0, True)
                 else:
                     sweep.sweep_with(dm, None, 0, pb.n, 1, perm, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell,
                                      wk.mu, 1.0, True)
                 if k % 2 == 0:
-                    if parallel:
-                        moved = anderson.extrapolate_blocks(dm, pb.n, nc, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I,
+                    if par:
+                        moved = anderson.extrapolate_blocks(dm, pb.n, dim, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I,
                                                             wk.cell, wk.mu, aw, perm, bstart, 2)
                     else:
-                        moved = anderson.extrapolate(dm, pb.n, nc, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell,
+                        moved = anderson.extrapolate(dm, pb.n, dim, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell,
                                                      wk.mu, aw)
                     if moved:
                         done += 1
-                        ref = bs.Work(pb, cell_off=cell_off)
-                        put_on_bodies(dm, pb.n, ref.C, wk.C.P[:pb.n].copy(), ref.v, ref.w, pb.inv_m, pb.inv_I,
-                                      ref.cell)
-                        vs = np.abs(ref.v).max()
-                        assert np.abs(wk.v - ref.v).max() <= 1e-9 * vs, k
-                        assert np.abs(wk.w - ref.w).max() <= 1e-9 * max(np.abs(ref.w).max(), vs / 1e-3), k
-                        assert np.abs(wk.cell.hdot - ref.cell.hdot).max() <= 1e-9 * max(np.abs(ref.cell.hdot).max(),
-                                                                                      1e-300), k
+                        check(wk, cell_off, k)
         finally:
             numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        return wk.C.P[:pb.n].copy(), done
+
+    def bodies_follow_impulses(wk, cell_off, k):
+        ref = bs.Work(pb, cell_off=cell_off)
+        put_on_bodies(dm, pb.n, ref.C, wk.C.P[:pb.n].copy(), ref.v, ref.w, pb.inv_m, pb.inv_I, ref.cell)
+        vs = np.abs(ref.v).max()
+        assert np.abs(wk.v - ref.v).max() <= 1e-9 * vs, k
+        assert np.abs(wk.w - ref.w).max() <= 1e-9 * max(np.abs(ref.w).max(), vs / 1e-3), k
+        assert np.abs(wk.cell.hdot - ref.cell.hdot).max() <= 1e-9 * max(np.abs(ref.cell.hdot).max(), 1e-300), k
+
+    runs = {}
+    for cell_off in (False, True):
+        runs[cell_off], done = accelerated(parallel, cell_off, bodies_follow_impulses)
         assert done >= 10
-        runs[cell_off] = wk.C.P[:pb.n].copy()
     if parallel:
-        serial = bs.Work(pb, cell_off=True)
-        aw = serial.anderson_work()
-        perm = np.zeros(pb.n, np.int64)
-        sweep.strip_blocks(pb.n, serial.C.i, serial.C.j, pb.s, 2, perm, np.zeros(4, np.int64))
-        anderson.begin(pb.n, dim, serial.C.P, serial.v, serial.w, serial.cell, aw)
-        for k in range(1, 41):
-            sweep.sweep_with(dm, None, 0, pb.n, 1, perm, serial.C, serial.v, serial.w, pb.inv_m, pb.inv_I,
-                             serial.cell, serial.mu, 1.0, True)
-            if k % 2 == 0:
-                anderson.extrapolate(dm, pb.n, dim, serial.C, serial.v, serial.w, pb.inv_m, pb.inv_I, serial.cell,
-                                     serial.mu, aw)
-        p = serial.C.P[:pb.n]
+        p = accelerated(False, True, lambda wk, cell_off, k: None)[0]
         assert np.abs(runs[True] - p).max() <= 1e-9 * np.abs(p).max()
 
 
