@@ -63,22 +63,28 @@ def genuine_case(dim: int, n: int, friction: float, seed: int, solver: dict):
 
 
 def prepare_genuine(dim: int, n: int, friction: float, seed: int, out: Path, log=print, prep_max_it: int = 5000,
-                    prep_rule: str = "flow", prep_tol: float = PREP_TOLERANCE):
+                    prep_rule: str = "flow", prep_tol: float = PREP_TOLERANCE, prep_threads: int = 1):
+    import numba
+
     from cdsim import bench_speed as bs
     from cdsim.initial import initial_state
     from cdsim.io.checkpoint import save_state
     from cdsim.renumber import spatially_ordered
 
     case = genuine_case(dim, n, friction, seed, {"criterion": prep_rule, "tolerance": prep_tol,
-                                                 "max_iterations": prep_max_it})
+                                                 "max_iterations": prep_max_it, "threads": prep_threads})
+    numba.set_num_threads(prep_threads)
     t0 = time.perf_counter()
     st = spatially_ordered(initial_state(case))
     t_gas = time.perf_counter() - t0
     stp = bs.make_stepper(case, st, 0)
     t1 = time.perf_counter()
     its = []
-    for _ in range(COMPRESS):
+    for k in range(COMPRESS):
         its.append(stp.step(st).iterations)
+        if (k + 1) % 50 == 0:   # a 10^6 preparation runs for an hour: say how far it is
+            log(f"    N={n}: compression step {k + 1}/{COMPRESS}, {time.perf_counter() - t1:.0f} s, "
+                f"{np.mean(its[-50:]):.0f} sweeps per step")
     t_comp = time.perf_counter() - t1
     phi_c = stp.packing_fraction(st)
     st.hdot[:] = 0.0
@@ -88,6 +94,7 @@ def prepare_genuine(dim: int, n: int, friction: float, seed: int, out: Path, log
         rep = stp.step(st)
         its.append(rep.iterations)
     t_shear = time.perf_counter() - t2
+    numba.set_num_threads(1)
     save_state(st, out / state_name(dim, n, friction, seed))
     info = {"gas_s": t_gas, "compress_s": t_comp, "shear_s": t_shear, "phi_compressed": phi_c,
             "phi": stp.packing_fraction(st), "Z": rep.coordination, "prep_sweeps_mean": float(np.mean(its)),
@@ -129,6 +136,8 @@ def main(argv=None):
                          "reached and every step would run to the cap)")
     ap.add_argument("--prep-rule", default="flow", help="stopping rule of the preparation (default flow)")
     ap.add_argument("--prep-tol", type=float, default=PREP_TOLERANCE, help="its tolerance (default 0.1)")
+    ap.add_argument("--prep-threads", type=int, default=1,
+                    help="threads of the preparation's solves (solver.threads: the strip-parallel sweep; default 1)")
     ap.add_argument("--reuse", action="store_true",
                     help="measure the packings already prepared in --out (their state files and JSON) again")
     a = ap.parse_args(argv)
@@ -148,7 +157,7 @@ def main(argv=None):
                                                                   "phi", "Z", "prep_sweeps_mean")}
         else:
             _, _, info = prepare_genuine(a.dim, n, a.friction, a.seed, out, prep_max_it=a.prep_max_it,
-                                          prep_rule=a.prep_rule, prep_tol=a.prep_tol)
+                                          prep_rule=a.prep_rule, prep_tol=a.prep_tol, prep_threads=a.prep_threads)
         row = {"n": n, **info}
         for threads in sorted({1, *a.threads}):   # one thread always: the table's and the fit's column
             t, it, conv, res = measure_in_fresh_process(path, threads)
