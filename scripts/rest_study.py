@@ -37,6 +37,10 @@ KIN_TOL = 1.0e-6
 SETTINGS = {
     "quad-velocity": {"criterion": "quad", "tolerance": 1e-3, "overlap_correction": "velocity"},
     "quad-position": {"criterion": "quad", "tolerance": 1e-3, "overlap_correction": "position"},
+    # the default rule with the flow rule's auto allowance (2e-4 <d>), and the default rule ten times tighter
+    "quad-allow2e-4": {"criterion": "quad", "tolerance": 1e-3, "overlap_tolerance": 2e-4,
+                       "overlap_correction": "velocity"},
+    "quad1e-4-velocity": {"criterion": "quad", "tolerance": 1e-4, "overlap_correction": "velocity"},
     "residual3e-4-position": {"criterion": "residual", "tolerance": 3e-4, "overlap_correction": "position"},
     "residual1e-4-position": {"criterion": "residual", "tolerance": 1e-4, "overlap_correction": "position"},
     "residual1e-4-velocity": {"criterion": "residual", "tolerance": 1e-4, "overlap_correction": "velocity"},
