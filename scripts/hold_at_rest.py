@@ -47,6 +47,8 @@ def hold(folder: Path, solver: dict, steps: int, log=print) -> dict:
         every = max(1, steps // 10)
         for k in range(steps):
             rep = stp.step(st)
+            if k == 0:
+                log(f"    first step: {rep.iterations} sweeps, residual {rep.residual:.2e}")
             its.append(rep.iterations)
             kes.append(rep.translational_energy / st.n / threshold)
             if (k + 1) % every == 0:
