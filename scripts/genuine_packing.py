@@ -14,7 +14,9 @@ Protocol (the scene of cdsim/bench_speed.py: radii uniform in [0.8, 1.2] mm, rho
   4. MEASURE steps more of that shear at the default solver settings (change rule, 1e-3): iterations per step,
      seconds per step (one core; with --threads 1 2 also on two threads, from the same state), and their fitted
      exponents against N.
-Writes a table (Markdown) and a JSON next to it; the prepared states are kept (checkpoint files).
+Writes a table (Markdown) and a JSON next to it; the prepared states are kept (checkpoint files). The
+preparation's solves run on one thread unless --prep-threads (the strip-parallel sweep); at 10^6 disks it takes
+hours on the 2-core machine of docs/ (docs/solver.md, "10^6 disks").
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ def prepare_genuine(dim: int, n: int, friction: float, seed: int, out: Path, log
     its = []
     for k in range(COMPRESS):
         its.append(stp.step(st).iterations)
-        if (k + 1) % 50 == 0:   # a 10^6 preparation runs for an hour: say how far it is
+        if (k + 1) % 50 == 0:   # a 10^6 preparation runs for hours here: say how far it is
             log(f"    N={n}: compression step {k + 1}/{COMPRESS}, {time.perf_counter() - t1:.0f} s, "
                 f"{np.mean(its[-50:]):.0f} sweeps per step")
     t_comp = time.perf_counter() - t1
