@@ -5,6 +5,12 @@ observable's mean over the same strain window compared with that of the tightest
     python scripts/observables_study.py runs/yade_aa/q1e-4_s1 --tols 1e-2 1e-3 3e-4 1e-4 --aa-tols 3e-4 1e-4 \\
         --ref-tol 1e-5 --out runs/observables_1e3
 
+RUN is a run folder, or a packing of scripts/genuine_packing.py (STATE.h5: its shear at constant sigma_yy, I ~ 1e-3,
+dt = 2e-4 s ~ 0.2 t_i, continued; 100 steps into the shear, not yet steady, but every setting starts from it):
+
+    python scripts/observables_study.py runs/genuine2d/genuine_2d_N10000_mu0.5_s1.h5 --tols 1e-3 \\
+        --aa-tols 1e-3 3e-4 --ref-tol 1e-4 --strain 0.05 --skip 0.005 --out runs/observables_2d_1e4
+
 The run folder holds case.toml and checkpoint.h5 of a steady shear (runs/yade_aa/q1e-4_s1: the quasi-2D YADE case
 of docs/solver.md, 1000 disks, mu = 0.5, sigma_yy = 10 kPa, I = 1e-3, dt = 0.1 t_i, after unit strain); its
 last stage is continued for --strain, under each setting the same state and steps (the change rule `quad` at the
@@ -29,6 +35,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
 
 BLOCKS = 10
 
@@ -39,16 +46,34 @@ def block_se(x: np.ndarray) -> float:
     return float(m.std(ddof=1) / np.sqrt(len(m))) if len(m) > 1 else float("nan")
 
 
+def genuine_friction(path: Path) -> float:
+    """mu of a state file named by scripts/genuine_packing.py (genuine_<d>d_N<n>_mu<mu>_s<seed>.h5)."""
+    import re
+
+    m = re.search(r"_mu([0-9.eE+-]+?)_s\d+\.h5$", path.name)
+    if m is None:
+        raise SystemExit(f"{path}: neither a run folder nor a state file name of scripts/genuine_packing.py")
+    return float(m.group(1))
+
+
 def shear(run: Path, tol: float, max_it: int, acceleration: str, strain: float, skip: float, log=print) -> dict:
+    from genuine_packing import genuine_case
+
     from cdsim import bench_speed as bs
     from cdsim.config import load_case
     from cdsim.io.checkpoint import load_state
 
     with tempfile.TemporaryDirectory() as tmp:
-        case = load_case(run / "case.toml", ['solver.criterion="quad"', f"solver.tolerance={tol!r}",
-                                             f"solver.max_iterations={max_it}",
-                                             f'solver.acceleration="{acceleration}"', f'output.directory="{tmp}"'])
-        st, _ = load_state(run / "checkpoint.h5")
+        if run.is_file():   # a packing of scripts/genuine_packing.py: its shear at constant sigma_yy continued
+            st, _ = load_state(run)
+            case = genuine_case(st.dim, st.n, genuine_friction(run), 1,
+                                {"criterion": "quad", "tolerance": tol, "max_iterations": max_it,
+                                 "acceleration": acceleration})
+        else:
+            case = load_case(run / "case.toml", ['solver.criterion="quad"', f"solver.tolerance={tol!r}",
+                                                 f"solver.max_iterations={max_it}",
+                                                 f'solver.acceleration="{acceleration}"', f'output.directory="{tmp}"'])
+            st, _ = load_state(run / "checkpoint.h5")
         stage = case.stages[-1]
         rate = abs(float(stage.control["xy"].strain_rate))
         target = float(stage.control["yy"].stress)
