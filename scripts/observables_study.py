@@ -79,6 +79,8 @@ def shear(run: Path, tol: float, max_it: int, acceleration: str, strain: float, 
         target = float(stage.control["yy"].stress)
         steps = int(round(strain / (rate * case.simulation.dt)))
         first = int(round(skip / (rate * case.simulation.dt)))
+        warm = bs.clone(st)   # one step on a copy first: numba's compilation or cache load stays out of the time
+        bs.make_stepper(case, warm, len(case.stages) - 1).step(warm)
         stp = bs.make_stepper(case, st, len(case.stages) - 1)
         d = st.dim
         obs = {"p": [], "mu_star": [], "phi": [], "z": []}
