@@ -122,6 +122,7 @@ def put(wk, R) -> None:
 
 
 def project(R, mu):
+    """R (nc, d) projected on the Coulomb cones, radially (|R_t| scaled to mu R_n; mu = 0: R_t = 0); a copy."""
     R = R.copy()
     R[:, 0] = np.maximum(R[:, 0], 0.0)
     if mu == 0.0:

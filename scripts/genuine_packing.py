@@ -53,6 +53,18 @@ def state_name(dim: int, n: int, friction: float, seed: int) -> str:
     return f"genuine_{dim}d_N{n}_mu{friction:g}_s{seed}.h5"
 
 
+def friction_of(path) -> float:
+    """mu of a packing from its file name (state_name's; any prefix, e.g. a tiled copy): the friction is the
+    case's, not the state's, so the name carries it. SystemExit for a name without it."""
+    import re
+
+    m = re.search(r"_mu([0-9.eE+-]+?)_s\d+\.h5$", Path(path).name)
+    if m is None:
+        raise SystemExit(f"{path}: not a state file name of scripts/genuine_packing.py (genuine_<d>d_N<n>_mu<mu>_s"
+                         "<seed>.h5), so its friction is unknown")
+    return float(m.group(1))
+
+
 def genuine_case(dim: int, n: int, friction: float, seed: int, solver: dict):
     """The case of the protocol: stage 0 the isotropic compression, stage 1 the shear at constant sigma_yy, with
     the given solver table."""

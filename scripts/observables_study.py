@@ -46,18 +46,8 @@ def block_se(x: np.ndarray) -> float:
     return float(m.std(ddof=1) / np.sqrt(len(m))) if len(m) > 1 else float("nan")
 
 
-def genuine_friction(path: Path) -> float:
-    """mu of a state file named by scripts/genuine_packing.py (genuine_<d>d_N<n>_mu<mu>_s<seed>.h5)."""
-    import re
-
-    m = re.search(r"_mu([0-9.eE+-]+?)_s\d+\.h5$", path.name)
-    if m is None:
-        raise SystemExit(f"{path}: neither a run folder nor a state file name of scripts/genuine_packing.py")
-    return float(m.group(1))
-
-
 def shear(run: Path, tol: float, max_it: int, acceleration: str, strain: float, skip: float, log=print) -> dict:
-    from genuine_packing import genuine_case
+    from genuine_packing import friction_of, genuine_case
 
     from cdsim import bench_speed as bs
     from cdsim.config import load_case
@@ -66,7 +56,7 @@ def shear(run: Path, tol: float, max_it: int, acceleration: str, strain: float, 
     with tempfile.TemporaryDirectory() as tmp:
         if run.is_file():   # a packing of scripts/genuine_packing.py: its shear at constant sigma_yy continued
             st, _ = load_state(run)
-            case = genuine_case(st.dim, st.n, genuine_friction(run), 1,
+            case = genuine_case(st.dim, st.n, friction_of(run), 1,
                                 {"criterion": "quad", "tolerance": tol, "max_iterations": max_it,
                                  "acceleration": acceleration})
         else:

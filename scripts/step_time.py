@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 import time
 from pathlib import Path
@@ -30,17 +29,15 @@ def main(argv=None) -> int:
     ap.add_argument("--acceleration", choices=("none", "anderson"), default="none", help="solver.acceleration")
     ap.add_argument("--json", action="store_true", help="print one JSON line (scripts/genuine_packing.py reads it)")
     a = ap.parse_args(argv)
-    from genuine_packing import genuine_case
+    from genuine_packing import friction_of, genuine_case
 
     from cdsim import bench_speed as bs
     from cdsim.io.checkpoint import load_state
 
-    m = re.search(r"_mu([0-9.eE+-]+?)_s\d+\.h5$", a.state.name)
-    if m is None:
-        raise SystemExit(f"{a.state}: not a state file name of scripts/genuine_packing.py")
+    mu = friction_of(a.state)
     numba.set_num_threads(a.threads)
     st, _ = load_state(a.state)
-    case = genuine_case(st.dim, st.n, float(m.group(1)), 1, {"max_iterations": 5000, "threads": a.threads,
+    case = genuine_case(st.dim, st.n, mu, 1, {"max_iterations": 5000, "threads": a.threads,
                                                              "acceleration": a.acceleration})
     stp = bs.make_stepper(case, st, 1)
     stp.step(st)   # compile / warm up

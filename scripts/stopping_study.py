@@ -21,7 +21,6 @@ components) and its max-norm form, the stress error max_kl |sigma_kl - sigma*_kl
 import argparse
 import json
 import math
-import re
 import sys
 import time
 from pathlib import Path
@@ -44,15 +43,11 @@ def problems(dim, n, mu, count, cache, tile_reps=None, n_shear=50):
 def genuine_problems(path, count):
     """The problems of ``count`` steps (every other one) of the shear at constant sigma_yy continued from a state
     of scripts/genuine_packing.py (a genuine, untiled packing): (dim, N, mu, problems, info)."""
-    from genuine_packing import genuine_case
+    from genuine_packing import friction_of, genuine_case
 
     from cdsim.io.checkpoint import NotAStateError, load_state
 
-    m = re.search(r"_mu([0-9.eE+-]+?)_s\d+\.h5$", Path(path).name)
-    if m is None:   # the friction is the case's, not the state's: genuine_packing.state_name carries it
-        raise SystemExit(f"--state {path}: not a file name of scripts/genuine_packing.py (genuine_<d>d_N<n>_mu<mu>_s"
-                         "<seed>.h5), so its friction is unknown")
-    mu = float(m.group(1))
+    mu = friction_of(path)
     try:
         st, _ = load_state(path)
     except NotAStateError as e:

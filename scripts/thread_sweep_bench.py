@@ -14,7 +14,6 @@ under stress control").
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 from pathlib import Path
@@ -57,16 +56,14 @@ def main(argv=None) -> int:
     ap.add_argument("states", nargs="+", type=Path, help="state files of scripts/genuine_packing.py")
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
-    from genuine_packing import genuine_case
+    from genuine_packing import friction_of, genuine_case
 
     from cdsim.io.checkpoint import load_state
 
     for path in a.states:
-        m = re.search(r"_mu([0-9.eE+-]+?)_s\d+\.h5$", path.name)
-        if m is None:
-            raise SystemExit(f"{path}: not a state file name of scripts/genuine_packing.py")
+        mu = friction_of(path)
         st, _ = load_state(path)
-        case = genuine_case(st.dim, st.n, float(m.group(1)), 1, {"max_iterations": 5000})
+        case = genuine_case(st.dim, st.n, mu, 1, {"max_iterations": 5000})
         pb = bs.capture_problems(case, st, 1)[0]
         sweeps = max(20, int(2e6 / pb.n))
         for cell_off in (False, True):

@@ -22,9 +22,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
 
 
 def extrapolating_backend(n_grains: int, alphas):
+    from coarse_correction import project
+
     from cdsim import bench_speed as bs
     from cdsim import phases
     from cdsim.core.apgd import put_on_bodies
@@ -50,9 +53,7 @@ def extrapolating_backend(n_grains: int, alphas):
                     if alpha:
                         R = Pw.copy()
                         R[hit] += alpha * (Pw[hit] - pP[order][pos[hit]])
-                        R[:, 0] = np.maximum(R[:, 0], 0.0)
-                        t = np.linalg.norm(R[:, 1:], axis=1)
-                        R[:, 1:] *= np.where(t > mu * R[:, 0], mu * R[:, 0] / np.maximum(t, 1e-300), 1.0)[:, None]
+                        R = project(R, mu)
                         put_on_bodies(DIM[v.shape[1]], n, Cc, R, vc, wc, inv_m, inv_I, cc)
                     sweeps.append(phases.solve(n, Cc, vc, wc, inv_m, inv_I, cc, mu, tol, *args, **kwargs)[0])
                 self.rows.append((n, float(hit.mean()), *sweeps))
