@@ -264,6 +264,12 @@ class Solver(_Model):
                             "of it are pulled back to half of it; auto = 2 max(1e-4, tolerance) (2e-4 with "
                             "criterion flow); 0 = pulled back to contact, no bound"
     )
+    reduction: Annotated[float, Field(ge=0, lt=1)] = Field(
+        0.0, description="nlgs only: a solve that meets its rule stops only once its residual velocity (the flow "
+                         "rule's measure) is at most reduction x the warm start's, or within the flow rule's bound "
+                         "at 1e-4; without it the error of a warm-started solve at rest can grow from step to step "
+                         "(docs/solver.md, \"The reduction condition\"); 0 = off"
+    )
     overlap_correction: Literal["velocity", "position"] = Field(
         "velocity", description="how an overlap deeper than half the allowance is removed: velocity = a separation "
                                 "velocity in the contact law (it stays in the grains as kinetic energy); position = "
@@ -455,6 +461,7 @@ class StageSolver(_Model):
     acceleration: Literal["none", "anderson"] | None = None
     overlap_tolerance: Literal["auto"] | NonNegFloat | None = None
     overlap_correction: Literal["velocity", "position"] | None = None
+    reduction: Annotated[float, Field(ge=0, lt=1)] | None = None
 
     @model_validator(mode="before")
     @classmethod

@@ -43,6 +43,10 @@ AUTO_MARGIN = 0.5
 #: the flow rule's speed scale at rest: the speed of a mean grain whose translational kinetic energy is the
 #: equilibrium threshold of until.equilibrium (its default kinetic_tolerance, 1e-6 p <d>^d)
 FLOW_REST_KINETIC = 1.0e-6
+#: the reduction condition's floor (solver.reduction, sweep.solve): a solve whose residual velocity is within the
+#: flow rule's bound at this tolerance needs no further reduction (the level at which the flow rule keeps a packing
+#: at rest: docs/solver.md, "At rest")
+REDUCTION_FLOOR_FLOW = 1.0e-4
 
 
 def flow_bound(tau: float, n: int, C: Contacts, ke_t: float, mass: np.ndarray, L: np.ndarray, d_mean: float,
@@ -201,6 +205,9 @@ class Stepper:
         self.method = sv.method
         self.relax = float(sv.relaxation)
         self.accelerate = sv.acceleration == "anderson"
+        # the reduction condition (solver.reduction; Gauss-Seidel only: sweep.solve), its floor set per step
+        self.reduction = float(sv.reduction) if sv.method == "nlgs" else 0.0
+        self.res_floor = 0.0
         rmean = 0.5 * self.d_mean
         # The allowance is a bound: no end-of-step overlap passes it once a solve stops before max_iterations (the
         # solve sweeps on until none does, sweep.solve's bound). The pull-back starts, and aims, at
@@ -340,6 +347,8 @@ class Stepper:
         tol = (flow_bound(self.tol, n_act, C, ke_t0, st.mass[:nm], L0, self.d_mean, V, dt) if self.flow_rule
                else self.tol)
         self.step_tolerance = tol
+        self.res_floor = (flow_bound(REDUCTION_FLOOR_FLOW, n_act, C, ke_t0, st.mass[:nm], L0, self.d_mean, V, dt)
+                          if self.reduction > 0.0 else 0.0)
         B.warm_start(n_act, C, sv, sw, s_im, s_iI, cell)
         # ---- 5. nonlinear Gauss-Seidel, the cell one more body of the sweep
         if self.threads > 1:
@@ -350,7 +359,8 @@ class Stepper:
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential, order=self.perm[:n_act],
                                         blocks=(self.bstart, self.threads, self.part), dt=dt,
-                                        bound=self.overlap_bound, anderson_work=self._anderson(C, st.v))
+                                        bound=self.overlap_bound, anderson_work=self._anderson(C, st.v),
+                                        reduction=self.reduction, res_floor=self.res_floor)
         elif self.method == "newton":
             iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, newton=True)
@@ -363,7 +373,8 @@ class Stepper:
             iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential, dt=dt, bound=self.overlap_bound,
-                                        anderson_work=self._anderson(C, sv))
+                                        anderson_work=self._anderson(C, sv), reduction=self.reduction,
+                                        res_floor=self.res_floor)
         hdot = cell.hdot
         rate_limited = bool(clip_cell_rate(hdot, cell.hdot_raw, cell.bound))
         # ---- report of the solved step

@@ -6,6 +6,10 @@ way the packing came to rest.
     python scripts/hold_at_rest.py runs/rest_1e-4/d2/d2_n1000_mu0.5_flow1e-4-velocity --steps 3000 \\
         --settings quad-velocity quad-allow2e-4 quad1e-4-velocity flow1e-4-velocity
 
+The same continues any run folder with a case.toml and a checkpoint.h5 (in the folder or in its run/): its
+case's second stage (index 1) from the checkpoint, e.g. the shear of ../shared/peers/yade2d (docs/solver.md, "The
+reduction condition").
+
 Per setting (the names of rest_study.SETTINGS, each a solver override of the folder's case; the hold stage
 runs from the checkpoint, no output written): the packing-fraction drift from the checkpoint's, the largest and
 the last translational kinetic energy per grain over the equilibrium threshold (1e-6 p <d>^d), the sweeps per
@@ -27,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 
-def hold(folder: Path, solver: dict, steps: int, log=print) -> dict:
+def hold(folder: Path, solver: dict, steps: int, log=print, per_step: int = 0) -> dict:
     import tomli_w
     from rest_study import D_MEAN, KIN_TOL, P0
 
@@ -38,7 +42,8 @@ def hold(folder: Path, solver: dict, steps: int, log=print) -> dict:
     sets = [f"solver.{k}={tomli_w.dumps({'v': v})[4:].strip()}" for k, v in solver.items()]
     with tempfile.TemporaryDirectory() as tmp:
         case = load_case(folder / "case.toml", [*sets, f'output.directory="{tmp}"'])
-        st, _ = load_state(folder / "run" / "checkpoint.h5")
+        ck = folder / "run" / "checkpoint.h5"
+        st, _ = load_state(ck if ck.exists() else folder / "checkpoint.h5")
         stp = bs.make_stepper(case, st, 1)
         threshold = KIN_TOL * P0 * D_MEAN ** st.dim
         phi0 = stp.packing_fraction(st)
@@ -49,6 +54,10 @@ def hold(folder: Path, solver: dict, steps: int, log=print) -> dict:
             rep = stp.step(st)
             if k == 0:
                 log(f"    first step: {rep.iterations} sweeps, residual {rep.residual:.2e}")
+            if k < per_step:
+                log(f"    step {k}: {rep.iterations} sweeps, residual {rep.residual:.2e}, KE / threshold "
+                    f"{rep.translational_energy / st.n / threshold:.3g}, phi drift "
+                    f"{stp.packing_fraction(st) - phi0:+.2e}, max overlap / <d> {rep.max_overlap / D_MEAN:.2e}")
             its.append(rep.iterations)
             kes.append(rep.translational_energy / st.n / threshold)
             if (k + 1) % every == 0:
@@ -66,10 +75,12 @@ def main(argv=None) -> int:
     ap.add_argument("folder", type=Path, help="a run folder of rest_study.py (case.toml, run/checkpoint.h5)")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--settings", nargs="+", default=["quad-velocity"], choices=sorted(SETTINGS))
+    ap.add_argument("--per-step", type=int, default=0, metavar="K",
+                    help="also print the sweeps, residual, kinetic energy and drift of each of the first K steps")
     a = ap.parse_args(argv)
     for name in a.settings:
         print(f"{a.folder.name}, held under {name}:", flush=True)
-        r = hold(a.folder, SETTINGS[name], a.steps, log=lambda s: print(s, flush=True))
+        r = hold(a.folder, SETTINGS[name], a.steps, log=lambda s: print(s, flush=True), per_step=a.per_step)
         print(f"  {name}: phi drift {r['drift']:+.2e} over {a.steps} steps, KE / threshold at most {r['ke_max']:.3g}, "
               f"{r['sweeps']:.0f} sweeps per step, {r['seconds']:.0f} s", flush=True)
     return 0

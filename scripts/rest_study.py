@@ -36,6 +36,11 @@ KIN_TOL = 1.0e-6
 #: solver overrides per setting name
 SETTINGS = {
     "quad-velocity": {"criterion": "quad", "tolerance": 1e-3, "overlap_correction": "velocity"},
+    # the default rule with the reduction condition (solver.reduction)
+    "quad-red1e-1": {"criterion": "quad", "tolerance": 1e-3, "reduction": 0.1},
+    "quad-red5e-2": {"criterion": "quad", "tolerance": 1e-3, "reduction": 0.05},
+    # the default rule with 20 sweeps at least (min_iterations): more sweeps per step do not stop the growth
+    "quad-min20": {"criterion": "quad", "tolerance": 1e-3, "min_iterations": 20},
     "quad-position": {"criterion": "quad", "tolerance": 1e-3, "overlap_correction": "position"},
     # the default rule with the flow rule's auto allowance (2e-4 <d>), and the default rule ten times tighter
     "quad-allow2e-4": {"criterion": "quad", "tolerance": 1e-3, "overlap_tolerance": 2e-4,

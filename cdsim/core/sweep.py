@@ -390,7 +390,8 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
 
 @jit
 def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu, relax,
-          tangential, tol, min_it, max_it, rule, dt=0.0, bound=np.inf, anderson=None):
+          tangential, tol, min_it, max_it, rule, dt=0.0, bound=np.inf, anderson=None, reduction=0.0,
+          res_floor=0.0):
     """Nonlinear Gauss-Seidel to convergence: mutates C.P, v, w, cell.hdot, cell.hdot_raw.
 
     The variant is chosen by the TYPES of three arguments, which numba resolves when it compiles solve (dead
@@ -419,6 +420,14 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     rule's tolerance leaves a contact that far off. `converged` is the rule's: a solve that met the rule but
     not yet the bound at max_it counts as converged, its end-of-step overlap (the log's max_overlap) shows the
     excess.
+    reduction, res_floor: the reduction condition (solver.reduction; 0: off): a solve that meets its rule (and its
+    bound) stops only once its residual velocity (contact.velocity_residual_rms, the flow rule's measure) is at most
+    max(reduction x that of the warm-started iterate, res_floor [m/s]), tested on the bound's schedule (every
+    max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV) sweeps while it fails). Without it the error of a
+    warm-started solve of a packing at rest grows from step to step (the velocity error a step leaves stays in the
+    grains, and the next warm start re-applies the impulse error that made it), unseen by the change rule until it
+    reaches the rule's level (docs/solver.md, "The reduction condition"). Like the bound, counted as converged
+    when the rule was met by max_it.
     anderson: None, or an anderson.AndersonWork: Anderson acceleration (cdsim/core/anderson.py): after
     anderson.state[5] plain sweeps, one extrapolation every anderson.state[3] sweeps that did not stop the solve
     (the rules are checked on the swept iterate first; not with RULE_ERROR, whose estimate assumes Gauss-Seidel's
@@ -432,6 +441,12 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     converged = False
     if n == 0:
         return 0, True, 0.0
+    # the reduction condition: a solve that meets its rule stops only once its residual velocity
+    # (velocity_residual_rms) is at most max(reduction * the warm start's, res_floor)
+    res_target = np.inf
+    if reduction > 0.0:
+        res_target = max(reduction * velocity_residual_rms(dim, n, C, mu, v, w, cell.hdot), res_floor)
+    guarded = bound < np.inf or res_target < np.inf
     change = np.empty(max_it if rule == RULE_ERROR else 0)
     next_check = ERROR_MIN_WINDOW + 1 if rule == RULE_ERROR else 1
     nc = C.P.shape[1] if tangential else 1
@@ -483,10 +498,12 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
             crit = criterion(dsq, dmax, sum_pn, n_pos, rule == RULE_MAX)
         if check:
             if it >= min_it and (crit < tol or rule == RULE_FLOW and crit <= tol):
-                if bound < np.inf:
+                if guarded:
                     rule_met = True
                     if it >= guard_next:
-                        if overlap_excess(dim, n, C, v, w, cell.hdot, dt, bound) > 0.0:
+                        if res_target < np.inf and velocity_residual_rms(dim, n, C, mu, v, w, cell.hdot) > res_target:
+                            guard_next = it + max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV)
+                        elif bound < np.inf and overlap_excess(dim, n, C, v, w, cell.hdot, dt, bound) > 0.0:
                             guard_next = it + max(1, it // GUARD_CHECK_DIV)
                         else:
                             converged = True

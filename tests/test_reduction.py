@@ -1,0 +1,148 @@
+"""The reduction condition (solver.reduction, cdsim/core/sweep.py solve): a Gauss-Seidel solve that meets its
+stopping rule stops only once its residual velocity is at most `reduction` x the warm start's, or within the flow
+rule's bound at REDUCTION_FLOOR_FLOW; and why it exists: without it, the error of a warm-started solve of a
+packing at rest grows from step to step (docs/solver.md, "The reduction condition")."""
+
+import types
+
+import numpy as np
+import pytest
+
+from cdsim import phases as cpu_phases
+from cdsim.core.contact import DIM, velocity_residual_rms
+
+
+class RecordingBackend(types.ModuleType):
+    """cdsim.phases with its solve wrapped: the residual velocity of the warm-started iterate (before the first
+    sweep), the floor and the reduction each solve received, and the iterations it took."""
+
+    def __init__(self):
+        super().__init__("recording_phases")
+        self.__dict__.update({k: getattr(cpu_phases, k) for k in dir(cpu_phases)
+                              if not k.startswith("__") and k != "solve"})
+        self.records = []
+
+    def solve(self, n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it, *args, **kwargs):
+        r0 = velocity_residual_rms(DIM[v.shape[1]], n, C, mu, v, w, cell.hdot) if n else 0.0
+        out = cpu_phases.solve(n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it, *args, **kwargs)
+        self.records.append((r0, kwargs.get("reduction", 0.0), kwargs.get("res_floor", 0.0), out[0], max_it))
+        return out
+
+
+def sheared_stepper(packed_state, solver, backend=None):
+    from helpers import case_dict
+
+    from cdsim.config import case_from_dict
+    from cdsim.control import stage_control
+    from cdsim.io.checkpoint import load_state
+    from cdsim.step import Stepper
+
+    d = case_dict(simulation={"dimension": 2, "dt": 1e-4, "seed": 7}, contact={"friction": 0.3}, solver=solver)
+    d["particles"] = {"from": str(packed_state[2] / "checkpoint.h5")}
+    d["cell"] = {}
+    d["stages"] = [{"until": {"steps": 20}, "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": 1e4},
+                                                         "xy": {"strain_rate": 1.0}}}]
+    case = case_from_dict(d)
+    st, _ = load_state(packed_state[2] / "checkpoint.h5")
+    stp = Stepper(case, st) if backend is None else Stepper(case, st, backend=backend)
+    stp.set_stage(*stage_control(case, 0, st.radius, st.cell_mass))
+    return stp, st
+
+
+@pytest.mark.parametrize("reduction", [0.1, 0.02])
+def test_each_solve_reduces_its_warm_start_residual(packed_state, reduction):
+    # a jammed packing sheared at constant sigma_yy under the change rule with the reduction condition: every
+    # solve that stops before max_iterations leaves a residual velocity (recomputed from the bodies) of at most
+    # max(reduction x the warm start's, the floor), and the floor is the flow rule's bound at 1e-4
+    from cdsim.step import REDUCTION_FLOOR_FLOW
+
+    backend = RecordingBackend()
+    stp, st = sheared_stepper(packed_state, {"tolerance": 1e-3, "reduction": reduction, "max_iterations": 20000},
+                              backend)
+    assert REDUCTION_FLOOR_FLOW == 1e-4
+    n_reduced = 0
+    for _ in range(20):
+        rep = stp.step(st)
+        r0, red, floor, iters, max_it = backend.records[-1]
+        assert red == reduction
+        assert floor > 0.0
+        assert iters < max_it
+        rms = velocity_residual_rms(DIM[2], rep.n_active, stp.contacts, stp.mu, st.v, st.w, st.hdot)
+        assert rms <= max(reduction * r0, floor) * (1 + 1e-9), (rms, r0, floor)
+        n_reduced += rms > floor
+    assert n_reduced > 0   # the reduction, not the floor, stopped some of these solves
+
+
+def test_reduction_off_is_the_plain_rule(packed_state):
+    # reduction = 0 (the default) changes nothing: the same steps bit for bit as a solve without the condition
+    # (res_floor is then not even computed), and a tighter reduction costs sweeps
+    stp0, st0 = sheared_stepper(packed_state, {"tolerance": 1e-3})
+    stp1, st1 = sheared_stepper(packed_state, {"tolerance": 1e-3, "reduction": 0.0})
+    stp2, st2 = sheared_stepper(packed_state, {"tolerance": 1e-3, "reduction": 0.02})
+    it0 = it2 = 0
+    for _ in range(10):
+        a, b, c = stp0.step(st0), stp1.step(st1), stp2.step(st2)
+        assert a.iterations == b.iterations
+        it0 += a.iterations
+        it2 += c.iterations
+    assert np.array_equal(st0.v, st1.v) and np.array_equal(st0.s, st1.s)
+    assert it2 > it0
+
+
+def test_apgd_ignores_the_reduction():
+    from cdsim.config import Solver
+    from cdsim.step import Stepper
+
+    sv = Solver(method="apgd", reduction=0.5)
+    stp = Stepper.__new__(Stepper)
+    stp.d_mean, stp.v_shape = 2e-3, (1, 2)
+    stp.configure_solver(sv)
+    assert stp.reduction == 0.0
+    stp.configure_solver(Solver(reduction=0.5))
+    assert stp.reduction == 0.5
+
+
+def held_at_rest(packed_state, solver, steps):
+    """The jammed packing of the packed_state fixture (compressed to a kinetic energy of 1e-8 p <d>^2 per grain)
+    held under the same stress control at dt = 0.5 t_i: the step reports and the packing-fraction drift."""
+    from helpers import case_dict
+
+    from cdsim.config import case_from_dict
+    from cdsim.control import stage_control
+    from cdsim.io.checkpoint import load_state
+    from cdsim.step import Stepper
+
+    t_i = 2e-3 * np.sqrt(2600.0 / 1e4)
+    d = case_dict(simulation={"dimension": 2, "dt": 0.5 * t_i, "seed": 7}, contact={"friction": 0.3},
+                  solver=dict(solver, max_iterations=5000))
+    d["particles"] = {"from": str(packed_state[2] / "checkpoint.h5")}
+    d["cell"] = {}
+    d["stages"] = [{"until": {"steps": steps},
+                    "control": {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}}]
+    case = case_from_dict(d)
+    st, _ = load_state(packed_state[2] / "checkpoint.h5")
+    stp = Stepper(case, st)
+    stp.set_stage(*stage_control(case, 0, st.radius, st.cell_mass))
+    phi0 = stp.packing_fraction(st)
+    reps = [stp.step(st) for _ in range(steps)]
+    return reps, stp.packing_fraction(st) - phi0
+
+
+def test_the_error_at_rest_grows_from_step_to_step_without_the_condition(packed_state):
+    # The mechanism the condition removes (docs/solver.md, "The reduction condition"). From a packing at rest
+    # the change rule at 1e-3 stops after its two minimum sweeps (the warm start is that good), but the
+    # velocity error a step leaves stays in the grains and the next warm start re-applies the impulse error that
+    # made it: the residual doubles every step (measured: 1.5e-7, 2.7e-7, 4.9e-7, ... 1.8e-4 after 12 steps)
+    # until it reaches the rule's own level, and the packing creeps (+4.8e-3 in 60 steps). With the condition at
+    # 0.05 the residual stays at the floor's level (5-6e-8, one step at 7.7e-7 over 60 steps), phi within 1e-6.
+    plain, drift_plain = held_at_rest(packed_state, {"tolerance": 1e-3}, 60)
+    res = np.array([r.residual for r in plain])
+    assert all(r.iterations == 2 for r in plain[:8])
+    assert np.all(res[1:9] / res[:8] > 1.5)          # geometric growth, step after step
+    assert res[10] > 100 * res[0]
+    assert drift_plain > 1e-3
+    held, drift_held = held_at_rest(packed_state, {"tolerance": 1e-3, "reduction": 0.05}, 60)
+    res_held = np.array([r.residual for r in held])
+    assert res_held.max() < 1e-5 < res[-30:].min()     # one spike of 13x the first step's, no growth:
+    assert np.median(res_held[-30:]) < 2 * res_held[0]
+    assert abs(drift_held) < 1e-5
