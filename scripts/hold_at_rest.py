@@ -7,8 +7,8 @@ way the packing came to rest.
         --settings quad-velocity quad-allow2e-4 quad1e-4-velocity flow1e-4-velocity
 
 The same continues any run folder with a case.toml and a checkpoint.h5 (in the folder or in its run/): its
-case's second stage (index 1) from the checkpoint, e.g. the shear of ../shared/peers/yade2d (docs/solver.md, "The
-reduction condition").
+case's second stage (index 1; --stage K another) from the checkpoint, e.g. the shear of ../shared/peers/yade2d
+(docs/solver.md, "The reduction condition").
 
 Per setting (the names of rest_study.SETTINGS, each a solver override of the folder's case; the hold stage
 runs from the checkpoint, no output written): the packing-fraction drift from the checkpoint's, the largest and
@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 
-def hold(folder: Path, solver: dict, steps: int, log=print, per_step: int = 0) -> dict:
+def hold(folder: Path, solver: dict, steps: int, log=print, per_step: int = 0, stage: int = 1) -> dict:
     import tomli_w
     from rest_study import D_MEAN, KIN_TOL, P0
 
@@ -44,7 +44,7 @@ def hold(folder: Path, solver: dict, steps: int, log=print, per_step: int = 0) -
         case = load_case(folder / "case.toml", [*sets, f'output.directory="{tmp}"'])
         ck = folder / "run" / "checkpoint.h5"
         st, _ = load_state(ck if ck.exists() else folder / "checkpoint.h5")
-        stp = bs.make_stepper(case, st, 1)
+        stp = bs.make_stepper(case, st, stage)
         threshold = KIN_TOL * P0 * D_MEAN ** st.dim
         phi0 = stp.packing_fraction(st)
         t0 = time.perf_counter()
@@ -75,12 +75,14 @@ def main(argv=None) -> int:
     ap.add_argument("folder", type=Path, help="a run folder of rest_study.py (case.toml, run/checkpoint.h5)")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--settings", nargs="+", default=["quad-velocity"], choices=sorted(SETTINGS))
+    ap.add_argument("--stage", type=int, default=1, help="the stage of the folder's case to continue (default 1)")
     ap.add_argument("--per-step", type=int, default=0, metavar="K",
                     help="also print the sweeps, residual, kinetic energy and drift of each of the first K steps")
     a = ap.parse_args(argv)
     for name in a.settings:
         print(f"{a.folder.name}, held under {name}:", flush=True)
-        r = hold(a.folder, SETTINGS[name], a.steps, log=lambda s: print(s, flush=True), per_step=a.per_step)
+        r = hold(a.folder, SETTINGS[name], a.steps, log=lambda s: print(s, flush=True), per_step=a.per_step,
+                 stage=a.stage)
         print(f"  {name}: phi drift {r['drift']:+.2e} over {a.steps} steps, KE / threshold at most {r['ke_max']:.3g}, "
               f"{r['sweeps']:.0f} sweeps per step, {r['seconds']:.0f} s", flush=True)
     return 0
