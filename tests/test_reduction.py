@@ -29,7 +29,9 @@ class RecordingBackend(types.ModuleType):
         return out
 
 
-def sheared_stepper(packed_state, solver, backend=None):
+def sheared_stepper(packed_state, solver, backend=None, dim=2):
+    """The packed_state (2D) or packed3d (3D) packing sheared in xy at constant sigma_yy, the other components
+    held at zero rate: (Stepper, state)."""
     from helpers import case_dict
 
     from cdsim.config import case_from_dict
@@ -37,11 +39,14 @@ def sheared_stepper(packed_state, solver, backend=None):
     from cdsim.io.checkpoint import load_state
     from cdsim.step import Stepper
 
-    d = case_dict(simulation={"dimension": 2, "dt": 1e-4, "seed": 7}, contact={"friction": 0.3}, solver=solver)
+    d = case_dict(simulation={"dimension": dim, "dt": 1e-4, "seed": 7}, contact={"friction": 0.3}, solver=solver)
     d["particles"] = {"from": str(packed_state[2] / "checkpoint.h5")}
     d["cell"] = {}
-    d["stages"] = [{"until": {"steps": 20}, "control": {"xx": {"strain_rate": 0.0}, "yy": {"stress": 1e4},
-                                                         "xy": {"strain_rate": 1.0}}}]
+    comps = ["xx", "yy", "xy"] if dim == 2 else ["xx", "yy", "zz", "xy", "xz", "yz"]
+    control = {c: {"strain_rate": 0.0} for c in comps}
+    control["yy"] = {"stress": 1e4}
+    control["xy"] = {"strain_rate": 1.0}
+    d["stages"] = [{"until": {"steps": 20}, "control": control}]
     case = case_from_dict(d)
     st, _ = load_state(packed_state[2] / "checkpoint.h5")
     stp = Stepper(case, st) if backend is None else Stepper(case, st, backend=backend)
@@ -49,16 +54,18 @@ def sheared_stepper(packed_state, solver, backend=None):
     return stp, st
 
 
-@pytest.mark.parametrize("reduction", [0.1, 0.02])
-def test_each_solve_reduces_its_warm_start_residual(packed_state, reduction):
+@pytest.mark.parametrize("dim, reduction, threads", [(2, 0.1, 1), (2, 0.02, 1), (2, 0.1, 2), (3, 0.1, 1)])
+def test_each_solve_reduces_its_warm_start_residual(request, dim, reduction, threads):
     # a jammed packing sheared at constant sigma_yy under the change rule with the reduction condition: every
     # solve that stops before max_iterations leaves a residual velocity (recomputed from the bodies) of at most
-    # max(reduction x the warm start's, the floor), and the floor is the flow rule's bound at 1e-4
+    # max(reduction x the warm start's, the floor), and the floor is the flow rule's bound at 1e-4. In 2D and 3D,
+    # serial and strip-parallel (two threads, the cell in the solve: each strip sweeps its own copy of the cell)
     from cdsim.step import REDUCTION_FLOOR_FLOW
 
+    packed = request.getfixturevalue("packed_state" if dim == 2 else "packed3d")
     backend = RecordingBackend()
-    stp, st = sheared_stepper(packed_state, {"tolerance": 1e-3, "reduction": reduction, "max_iterations": 20000},
-                              backend)
+    stp, st = sheared_stepper(packed, {"tolerance": 1e-3, "reduction": reduction, "max_iterations": 20000,
+                                       "threads": threads}, backend, dim)
     assert REDUCTION_FLOOR_FLOW == 1e-4
     n_reduced = 0
     for _ in range(20):
@@ -67,7 +74,7 @@ def test_each_solve_reduces_its_warm_start_residual(packed_state, reduction):
         assert red == reduction
         assert floor > 0.0
         assert iters < max_it
-        rms = velocity_residual_rms(DIM[2], rep.n_active, stp.contacts, stp.mu, st.v, st.w, st.hdot)
+        rms = velocity_residual_rms(DIM[dim], rep.n_active, stp.contacts, stp.mu, st.v, st.w, st.hdot)
         assert rms <= max(reduction * r0, floor) * (1 + 1e-9), (rms, r0, floor)
         n_reduced += rms > floor
     assert n_reduced > 0   # the reduction, not the floor, stopped some of these solves
