@@ -31,7 +31,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 
-def hold(folder: Path, solver: dict, steps: int, log=print, per_step: int = 0, stage: int = 1) -> dict:
+def hold(folder: Path, solver: dict, steps: int, log=print, per_step: int = 0, stage: int = 1,
+         extra: tuple = ()) -> dict:
     import tomli_w
     from rest_study import D_MEAN, KIN_TOL, P0
 
@@ -41,7 +42,7 @@ def hold(folder: Path, solver: dict, steps: int, log=print, per_step: int = 0, s
 
     sets = [f"solver.{k}={tomli_w.dumps({'v': v})[4:].strip()}" for k, v in solver.items()]
     with tempfile.TemporaryDirectory() as tmp:
-        case = load_case(folder / "case.toml", [*sets, f'output.directory="{tmp}"'])
+        case = load_case(folder / "case.toml", [*sets, *extra, f'output.directory="{tmp}"'])
         ck = folder / "run" / "checkpoint.h5"
         st, _ = load_state(ck if ck.exists() else folder / "checkpoint.h5")
         stp = bs.make_stepper(case, st, stage)
@@ -76,13 +77,15 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--settings", nargs="+", default=["quad-velocity"], choices=sorted(SETTINGS))
     ap.add_argument("--stage", type=int, default=1, help="the stage of the folder's case to continue (default 1)")
+    ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
+                    help="a case override after the setting's (repeatable), e.g. --set 'solver.acceleration=\"none\"'")
     ap.add_argument("--per-step", type=int, default=0, metavar="K",
                     help="also print the sweeps, residual, kinetic energy and drift of each of the first K steps")
     a = ap.parse_args(argv)
     for name in a.settings:
         print(f"{a.folder.name}, held under {name}:", flush=True)
         r = hold(a.folder, SETTINGS[name], a.steps, log=lambda s: print(s, flush=True), per_step=a.per_step,
-                 stage=a.stage)
+                 stage=a.stage, extra=tuple(a.extra))
         print(f"  {name}: phi drift {r['drift']:+.2e} over {a.steps} steps, KE / threshold at most {r['ke_max']:.3g}, "
               f"{r['sweeps']:.0f} sweeps per step, {r['seconds']:.0f} s", flush=True)
     return 0
