@@ -29,9 +29,9 @@ class RecordingBackend(types.ModuleType):
         return out
 
 
-def sheared_stepper(packed_state, solver, backend=None, dim=2):
-    """The packed_state (2D) or packed3d (3D) packing sheared in xy at constant sigma_yy, the other components
-    held at zero rate: (Stepper, state)."""
+def stepper_on(packed, solver, control, dt, dim=2, backend=None):
+    """A Stepper on the packing of a conftest fixture (packed_state, packed3d), one stage under control at dt:
+    (Stepper, state)."""
     from helpers import case_dict
 
     from cdsim.config import case_from_dict
@@ -39,19 +39,25 @@ def sheared_stepper(packed_state, solver, backend=None, dim=2):
     from cdsim.io.checkpoint import load_state
     from cdsim.step import Stepper
 
-    d = case_dict(simulation={"dimension": dim, "dt": 1e-4, "seed": 7}, contact={"friction": 0.3}, solver=solver)
-    d["particles"] = {"from": str(packed_state[2] / "checkpoint.h5")}
+    d = case_dict(simulation={"dimension": dim, "dt": dt, "seed": 7}, contact={"friction": 0.3}, solver=solver)
+    d["particles"] = {"from": str(packed[2] / "checkpoint.h5")}
     d["cell"] = {}
+    d["stages"] = [{"until": {"steps": 20}, "control": control}]
+    case = case_from_dict(d)
+    st, _ = load_state(packed[2] / "checkpoint.h5")
+    stp = Stepper(case, st) if backend is None else Stepper(case, st, backend=backend)
+    stp.set_stage(*stage_control(case, 0, st.radius, st.cell_mass))
+    return stp, st
+
+
+def sheared_stepper(packed, solver, backend=None, dim=2):
+    """The packed_state (2D) or packed3d (3D) packing sheared in xy at constant sigma_yy, the other components
+    held at zero rate: (Stepper, state)."""
     comps = ["xx", "yy", "xy"] if dim == 2 else ["xx", "yy", "zz", "xy", "xz", "yz"]
     control = {c: {"strain_rate": 0.0} for c in comps}
     control["yy"] = {"stress": 1e4}
     control["xy"] = {"strain_rate": 1.0}
-    d["stages"] = [{"until": {"steps": 20}, "control": control}]
-    case = case_from_dict(d)
-    st, _ = load_state(packed_state[2] / "checkpoint.h5")
-    stp = Stepper(case, st) if backend is None else Stepper(case, st, backend=backend)
-    stp.set_stage(*stage_control(case, 0, st.radius, st.cell_mass))
-    return stp, st
+    return stepper_on(packed, solver, control, 1e-4, dim, backend)
 
 
 @pytest.mark.parametrize("dim, reduction, threads", [(2, 0.1, 1), (2, 0.02, 1), (2, 0.1, 2), (3, 0.1, 1)])
@@ -112,24 +118,9 @@ def test_apgd_ignores_the_reduction():
 def held_at_rest(packed_state, solver, steps):
     """The jammed packing of the packed_state fixture (compressed to a kinetic energy of 1e-8 p <d>^2 per grain)
     held under the same stress control at dt = 0.5 t_i: the step reports and the packing-fraction drift."""
-    from helpers import case_dict
-
-    from cdsim.config import case_from_dict
-    from cdsim.control import stage_control
-    from cdsim.io.checkpoint import load_state
-    from cdsim.step import Stepper
-
     t_i = 2e-3 * np.sqrt(2600.0 / 1e4)
-    d = case_dict(simulation={"dimension": 2, "dt": 0.5 * t_i, "seed": 7}, contact={"friction": 0.3},
-                  solver=dict(solver, max_iterations=5000))
-    d["particles"] = {"from": str(packed_state[2] / "checkpoint.h5")}
-    d["cell"] = {}
-    d["stages"] = [{"until": {"steps": steps},
-                    "control": {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}}]
-    case = case_from_dict(d)
-    st, _ = load_state(packed_state[2] / "checkpoint.h5")
-    stp = Stepper(case, st)
-    stp.set_stage(*stage_control(case, 0, st.radius, st.cell_mass))
+    control = {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}
+    stp, st = stepper_on(packed_state, dict(solver, max_iterations=5000), control, 0.5 * t_i)
     phi0 = stp.packing_fraction(st)
     reps = [stp.step(st) for _ in range(steps)]
     return reps, stp.packing_fraction(st) - phi0

@@ -501,7 +501,9 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
                 if guarded:
                     rule_met = True
                     if it >= guard_next:
-                        if res_target < np.inf and velocity_residual_rms(dim, n, C, mu, v, w, cell.hdot) > res_target:
+                        # (the flow rule's crit is that residual of this very iterate: not computed twice)
+                        if res_target < np.inf and (crit if rule == RULE_FLOW else velocity_residual_rms(
+                                dim, n, C, mu, v, w, cell.hdot)) > res_target:
                             guard_next = it + max(RESIDUAL_CHECK_MIN, it // RESIDUAL_CHECK_DIV)
                         elif bound < np.inf and overlap_excess(dim, n, C, v, w, cell.hdot, dt, bound) > 0.0:
                             guard_next = it + max(1, it // GUARD_CHECK_DIV)
