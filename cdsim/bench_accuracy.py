@@ -93,7 +93,9 @@ def _case(n, radius, friction, stages, seed, dt=1e-4, tol=1e-4, phi0=0.6, log_ev
         "particles": {"count": n, "density": RHO, "radius": radius},
         "contact": {"friction": friction},
         "cell": {"packing_fraction": phi0},
-        "solver": {"tolerance": tol, "max_iterations": max_iterations},
+        # reduction 0: the figures of docs/accuracy.md were measured without the reduction condition, which the
+        # default ("auto") now takes in the compression stages; the shears are driven and take none either way
+        "solver": {"tolerance": tol, "max_iterations": max_iterations, "reduction": 0.0},
         "output": {"log_every": log_every, "snapshot_every": snapshot_every},
         "stages": stages,
     }

@@ -74,7 +74,9 @@ def case_dict(n: int, friction: float, seed: int, stages: list, threads: int = 1
         "particles": {"count": n, "density": RHO, "radius": dict(RADIUS)},
         "contact": {"friction": friction},
         "cell": {"packing_fraction": GAS_PHI[dim]},
-        "solver": {"max_iterations": 5000, "threads": threads},
+        # reduction 0: the preparations of docs/performance.md and docs/solver.md were made without the reduction
+        # condition, which the default ("auto") now takes in their compression stages
+        "solver": {"max_iterations": 5000, "threads": threads, "reduction": 0.0},
         "stages": stages,
     }
 

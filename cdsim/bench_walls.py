@@ -58,7 +58,9 @@ def _walls_case(n, h, stages, seed, friction=0.5, kind="flat", gravity=None, dt=
         "contact": {"friction": friction},
         "cell": {"h": h},
         "walls": {"kind": kind},
-        "solver": {"criterion": "flow", "tolerance": tol, "overlap_tolerance": 3e-3, "max_iterations": 5000},
+        # reduction 0: docs/walls.md's figures were measured without it (the default "auto" takes it at rest)
+        "solver": {"criterion": "flow", "tolerance": tol, "overlap_tolerance": 3e-3, "max_iterations": 5000,
+                   "reduction": 0.0},
         "output": {"log_every": log_every, "snapshot_every": snapshot_every, "checkpoint_every": 0},
         "stages": stages,
     }

@@ -225,6 +225,10 @@ class Detection(_Model):
 
 
 # --------------------------------------------------------------------------- [solver]
+#: solver.reduction: a fraction, or auto (cdsim/step.py, AUTO_REDUCTION: by the stage's drive)
+Reduction = Literal["auto"] | Annotated[float, Field(ge=0, lt=1)]
+
+
 class Solver(_Model):
     """[solver]: nonlinear Gauss-Seidel settings."""
 
@@ -264,11 +268,13 @@ class Solver(_Model):
                             "of it are pulled back to half of it; auto = 2 max(1e-4, tolerance) (2e-4 with "
                             "criterion flow); 0 = pulled back to contact, no bound"
     )
-    reduction: Annotated[float, Field(ge=0, lt=1)] = Field(
-        0.0, description="nlgs only: a solve that meets its rule stops only once its residual velocity (the flow "
-                         "rule's measure) is at most reduction x the warm start's, or within the flow rule's bound "
-                         "at 1e-4; without it the error of a warm-started solve at rest can grow from step to step "
-                         "(docs/solver.md, \"The reduction condition\"); 0 = off"
+    reduction: Reduction = Field(
+        "auto", description="nlgs only: a solve that meets its rule stops only once its residual velocity (the flow "
+                            "rule's measure) is at most reduction x the warm start's, or within the flow rule's bound "
+                            "at 1e-4; without it the error of a warm-started solve at rest grows from step to step "
+                            "(docs/solver.md, \"The reduction condition\"); 0 = off; auto = 0.1 in a stage that "
+                            "imposes no motion (no strain-controlled component at a nonzero rate, no wall at a "
+                            "nonzero imposed velocity: compressions, holds), 0 in a driven one (a shear)"
     )
     overlap_correction: Literal["velocity", "position"] = Field(
         "velocity", description="how an overlap deeper than half the allowance is removed: velocity = a separation "
@@ -461,7 +467,7 @@ class StageSolver(_Model):
     acceleration: Literal["none", "anderson"] | None = None
     overlap_tolerance: Literal["auto"] | NonNegFloat | None = None
     overlap_correction: Literal["velocity", "position"] | None = None
-    reduction: Annotated[float, Field(ge=0, lt=1)] | None = None
+    reduction: Reduction | None = None
 
     @model_validator(mode="before")
     @classmethod
@@ -889,7 +895,11 @@ def _pydantic_problems(err: ValidationError) -> list[tuple[str, str]]:
     out = []
     for loc, msgs in by_loc.items():
         if any("'auto' or a positive number" in m for m in msgs):
-            out.append((loc, "must be 'auto' or a positive number"))
+            # a number that breaks a bound says which ('auto' or a number in [0, 1): "must be less than 1")
+            bounds = [m for m in msgs if m.startswith("must be ") and "'auto'" not in m
+                      and not m.startswith(_TYPE_WORDS["float_type"])]
+            out.append((loc, "must be 'auto' or a number that is " + bounds[0][len("must be "):] if bounds
+                        else "must be 'auto' or a positive number"))
         else:
             out.extend((loc, m) for m in msgs)
     return out

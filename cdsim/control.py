@@ -100,6 +100,11 @@ class CellControl:
     def any_stress(self) -> bool:
         return bool(self.stress_comps)
 
+    @property
+    def imposes_motion(self) -> bool:
+        """A strain-controlled component at a nonzero rate (the stage deforms the cell whatever the grains do)."""
+        return bool(np.any(self.rate != 0.0))
+
     def imposed_hdot(self, h: np.ndarray) -> np.ndarray:
         """hdot_kl = rate_kl h_ll on strain-controlled components (zeros elsewhere)."""
         return self.rate * np.diag(h)[None, :]

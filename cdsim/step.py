@@ -47,6 +47,12 @@ FLOW_REST_KINETIC = 1.0e-6
 #: flow rule's bound at this tolerance needs no further reduction (the level at which the flow rule keeps a packing
 #: at rest: docs/solver.md, "At rest")
 REDUCTION_FLOOR_FLOW = 1.0e-4
+#: solver.reduction = "auto" (the default): this reduction in a stage that imposes no motion (every strain-controlled
+#: cell component at rate 0, no wall moved at an imposed velocity: compressions, holds, settling), where a packing
+#: must come to rest and the warm-started error otherwise grows from step to step; none in a driven stage (a
+#: shear), where the error does not build up and the condition costs what a tighter tolerance costs
+#: (docs/solver.md, "The reduction condition")
+AUTO_REDUCTION = 0.1
 
 
 def flow_bound(tau: float, n: int, C: Contacts, ke_t: float, mass: np.ndarray, L: np.ndarray, d_mean: float,
@@ -205,8 +211,10 @@ class Stepper:
         self.method = sv.method
         self.relax = float(sv.relaxation)
         self.accelerate = sv.acceleration == "anderson"
-        # the reduction condition (solver.reduction; Gauss-Seidel only: sweep.solve), its floor set per step
-        self.reduction = float(sv.reduction) if sv.method == "nlgs" else 0.0
+        # the reduction condition (solver.reduction; Gauss-Seidel only: sweep.solve), "auto" resolved per stage
+        # (stage_reduction), its floor set per step
+        self.reduction_setting = sv.reduction if sv.method == "nlgs" else 0.0
+        self.reduction = self.stage_reduction()
         self.res_floor = 0.0
         rmean = 0.5 * self.d_mean
         # The allowance is a bound: no end-of-step overlap passes it once a solve stops before max_iterations (the
@@ -248,6 +256,21 @@ class Stepper:
             raise ValueError("a case with walls needs the stage's WallControl")
         if solver is not None:
             self.configure_solver(solver)
+        self.reduction = self.stage_reduction()
+
+    def stage_reduction(self) -> float:
+        """The reduction condition this stage's solves take: solver.reduction as given, or for "auto"
+        AUTO_REDUCTION when the stage imposes no motion (no strain-controlled cell component at a nonzero rate,
+        no wall at a nonzero imposed velocity) and 0 when it does, or before any stage is set."""
+        setting = self.reduction_setting
+        if setting != "auto":
+            return float(setting)
+        control = getattr(self, "control", None)
+        if control is None:
+            return 0.0
+        walls = getattr(self, "wall_control", None)
+        driven = control.imposes_motion or (walls is not None and walls.imposes_motion)
+        return 0.0 if driven else AUTO_REDUCTION
 
     def volume(self, st: SimState) -> float:
         """The volume the stress and the packing fraction refer to: the cell's, or the layer between the walls."""

@@ -95,6 +95,11 @@ class WallControl:
                     value[w, a] = dof.velocity
         return cls(stress, value)
 
+    @property
+    def imposes_motion(self) -> bool:
+        """A degree of freedom held at a nonzero imposed velocity (the stage moves a wall whatever the grains do)."""
+        return bool(np.any(~self.stress & (self.value != 0.0)))
+
     def inv_mass(self, mass: float) -> np.ndarray:
         """(2, d): 1/M on the stress-controlled degrees of freedom, 0 on the imposed ones."""
         return np.where(self.stress, 1.0 / mass, 0.0)

@@ -67,6 +67,11 @@ SETTINGS = {
     "aa-flow1e-1-velocity": {"criterion": "flow", "tolerance": 1e-1, "acceleration": "anderson"},
     "aa-flow1e-4-velocity": {"criterion": "flow", "tolerance": 1e-4, "acceleration": "anderson"},
 }
+# every setting above names its reduction condition (0 unless it says): the tables of docs/solver.md were measured
+# before the default became "auto" (0.1 in stages that impose no motion, as every stage here); "default" is the
+# present default, the change rule at 1e-3 with reduction "auto"
+SETTINGS = {name: {"reduction": 0.0, **s} for name, s in SETTINGS.items()}
+SETTINGS["default"] = {}
 
 
 def components(dim: int) -> list[str]:

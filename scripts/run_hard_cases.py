@@ -689,7 +689,8 @@ def case_tiny(size: str, root: Path, case: str = "tiny_cell", dim: int = 2, shea
 
 
 @hard_case("shear_to_50", "simple shear to gamma = 50: remaps, |h_xy| <= h_xx/2, no drift of q/p and phi")
-def case_shear50(size: str, root: Path, name: str = "shear_to_50", quick: tuple = (40, 6.0)) -> list[Check]:
+def case_shear50(size: str, root: Path, name: str = "shear_to_50", quick: tuple = (40, 6.0),
+                 quick_steady: tuple = (0.05, 0.01)) -> list[Check]:
     o = run_hard(name, _size(size, [f"particles.count={quick[0]}", f"stages.1.until.strain_xy={quick[1]}"], []),
                  root / name)
     log = o.log()
@@ -697,6 +698,9 @@ def case_shear50(size: str, root: Path, name: str = "shear_to_50", quick: tuple 
     target = float(o.case.stages[1].until.strain_xy)
     gamma = float(o.summary["stages"][1]["strain"]["xy"]) if len(o.summary["stages"]) > 1 else float("nan")
     q1, q3 = len(sh) // 4, 3 * len(sh) // 4  # 2nd vs 4th quarter: the start-up transient left out
+    # the steadiness bounds on the quarter means of q/p and phi: 0.05 and 0.01 at the full sizes; quick_steady
+    # where the quick size's noise is larger (shear_to_20_3d below)
+    qp_bound, phi_bound = quick_steady if size == "quick" else (0.05, 0.01)
     qp = (sh.q / sh.p).to_numpy()
     phi = sh.packing_fraction.to_numpy()
     s = o.probe.stage(1)
@@ -721,11 +725,11 @@ def case_shear50(size: str, root: Path, name: str = "shear_to_50", quick: tuple 
         *([check(o.name, "max |h_xz| / h_xx, |h_yz| / h_yy (log rows)", tilts, "<= 0.5 + 1e-3",
                  tilts <= 0.5 + 1e-3)] if o.case.dim == 3 else []),
         check(o.name, "mean q/p, 2nd vs 4th quarter of the shear",
-              f"{qp[q1:len(sh) // 2].mean():.3f} vs {qp[q3:].mean():.3f}", "differ < 0.05",
-              abs(qp[q1:len(sh) // 2].mean() - qp[q3:].mean()) < 0.05),
+              f"{qp[q1:len(sh) // 2].mean():.3f} vs {qp[q3:].mean():.3f}", f"differ < {qp_bound:g}",
+              abs(qp[q1:len(sh) // 2].mean() - qp[q3:].mean()) < qp_bound),
         check(o.name, "mean packing fraction, 2nd vs 4th quarter",
-              f"{phi[q1:len(sh) // 2].mean():.4f} vs {phi[q3:].mean():.4f}", "differ < 0.01",
-              abs(phi[q1:len(sh) // 2].mean() - phi[q3:].mean()) < 0.01),
+              f"{phi[q1:len(sh) // 2].mean():.4f} vs {phi[q3:].mean():.4f}", f"differ < {phi_bound:g}",
+              abs(phi[q1:len(sh) // 2].mean() - phi[q3:].mean()) < phi_bound),
         overlap_check(o, s["max_overlap"], 1e-2, "shear"),
         growth_check(o, s["max_overlap"], "shear"),
         *energy_checks(o, 1, "shear"),
@@ -835,7 +839,13 @@ def case_tiny_3d(size: str, root: Path) -> list[Check]:
 
 @hard_case("shear_to_20_3d", "3D simple shear to gamma = 20: remaps, every tilt <= 1/2, no drift of q/p and phi")
 def case_shear20_3d(size: str, root: Path) -> list[Check]:
-    return case_shear50(size, root, "shear_to_20_3d", quick=QUICK_3D["shear_to_20_3d"])
+    # At the quick size (60 spheres to gamma = 3) the quarter means are noise: a row's q/p has a standard deviation
+    # of 0.13-0.17. Over seeds 2, 3 and 41-44 (docs/hard-cases.md) the quarter differences reached 0.19 (q/p) and
+    # 0.015 (phi), and the full size's bounds (0.05, 0.01) failed on 4 of those 6 seeds under the old default
+    # (2, 3, 42, 43), as under Anderson acceleration and the present default: at this size they judged the seed,
+    # not the shear. Quick bounds of 3x the rms difference over those runs (0.082 for q/p, 12 runs; 0.0092 for
+    # phi, 8 runs) still catch a drift of a few percent in phi; the full size keeps 0.05 and 0.01.
+    return case_shear50(size, root, "shear_to_20_3d", quick=QUICK_3D["shear_to_20_3d"], quick_steady=(0.25, 0.03))
 
 
 #: the --quick sizes of the 3D cases (count, and strain / steps where the case has one)

@@ -16,7 +16,8 @@ def make_packed(out, tilt=0.0, n=180):
         particles={"count": n, "density": 2600.0,
                    "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
         contact={"friction": 0.3},
-        solver={"tolerance": 1e-6, "max_iterations": 5000},
+        # reduction 0: the packing the tests' measured figures refer to (made before the default became "auto")
+        solver={"tolerance": 1e-6, "max_iterations": 5000, "reduction": 0.0},
         output={"log_every": 10},
         stages=[{"name": "compress", "until": {"equilibrium": True, "max_time": 1.0, "kinetic_tolerance": 1e-8},
                  "control": {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}}],
@@ -62,7 +63,7 @@ def make_packed3d(out, n=160, mu=0.3):
         particles={"count": n, "density": 2600.0,
                    "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
         contact={"friction": mu},
-        solver={"tolerance": 1e-5, "max_iterations": 5000},
+        solver={"tolerance": 1e-5, "max_iterations": 5000, "reduction": 0.0},   # as packed_state's
         output={"log_every": 10},
         stages=[{"name": "compress", "until": {"equilibrium": True, "max_time": 1.0, "kinetic_tolerance": 1e-8},
                  "control": comps}],

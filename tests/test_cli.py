@@ -83,7 +83,11 @@ def test_demo_run_folder(demo_run):
     late = shear[shear["stage_strain_xy"] >= 0.5]
     assert sp["mu"] == pytest.approx((-late["stress_xy"] / late["stress_yy"]).mean(), rel=1e-12)
     assert 0.2 < sp["mu"] < 0.36
-    assert sp["packing_fraction_start"] == phi0 and sp["packing_fraction"] < phi0 - 0.005
+    # it does not compact. (It was "dilates by more than 5e-3": true of the old default's compressed packing on
+    # this seed, 0.812 -> 0.797, and not of the scene: on seeds 3 and 4 the old default's packings dilated by
+    # 9e-3 and 1.9e-3, and under the present default, whose compression comes to rest, by 1.1e-3, 2.6e-3 and
+    # 1.5e-3 on seeds 2-4: the compressed packing is already near the shear's steady phi at mu = 0.5.)
+    assert sp["packing_fraction_start"] == phi0 and sp["packing_fraction"] < phi0
     # rigid grains: overlaps stay tiny (the allowance is 1e-3 <d> at the default tolerance)
     assert log["max_overlap"].max() < 2.5e-3 * 2e-3
     # time and steps consistent with dt

@@ -93,9 +93,7 @@ def test_flow_rule_resume_is_bitwise(tmp_path):
     assert_interrupted_run_resumes_bitwise(d, tmp_path, 517)
 
 
-@pytest.mark.parametrize("solver", [{"criterion": "flow", "tolerance": 1e-4},
-                                    {"criterion": "quad", "tolerance": 1e-3, "reduction": 0.1}],
-                         ids=["flow1e-4", "quad-reduction0.1"])
+@pytest.mark.parametrize("solver", [{"criterion": "flow", "tolerance": 1e-4}, {}], ids=["flow1e-4", "default"])
 def test_packing_at_rest_stays_at_rest(tmp_path, solver):
     # the rest test: a packing (100 disks, mu = 0.3) compressed by stress control at dt = 0.2 t_i comes
     # to rest (the equilibrium rule), then 10^4 steps at dt = 0.5 t_i (t_i = <d> sqrt(rho / p)) keep every
@@ -104,9 +102,10 @@ def test_packing_at_rest_stays_at_rest(tmp_path, solver):
     # drift 4-8e-5, kinetic energy at most 0.85 of the threshold); at 1e-3 on four (three drift by 1.4e-4 to
     # 2.3e-3), at 1e-2 on five, at 0.1 on one, under the default change rule on none (kinetic energy 7-40x the
     # threshold, drift 8e-3 to 2.3e-2). It was 1e-3 here until that seed study (the earlier claim of seven of
-    # seven at 1e-3 came from another protocol and older code). The change rule with the reduction condition
-    # at 0.1 (solver.reduction, tests/test_reduction.py) passes on seven of seven too (largest drift 7.1e-5, kinetic
-    # energy at most 0.17 of the threshold) at 72 sweeps per step in the compression against the flow rule's 968.
+    # seven at 1e-3 came from another protocol and older code). The default, the change rule with the reduction
+    # condition "auto" (0.1 in these two stages, which impose no motion: solver.reduction, tests/test_reduction.py),
+    # passes on seven of seven too (largest drift 7.1e-5, kinetic energy at most 0.17 of the threshold) at 72 sweeps
+    # per step in the compression against the flow rule's 968.
     import pandas as pd
     from helpers import load_script
 

@@ -118,8 +118,9 @@ def test_chain_of_overlaps_converges():
 
 
 def test_pull_back_energy_is_booked_not_negative_dissipation(packed_state, tmp_path):
-    # a jammed packing held at its pressure with the old default (change rule at 1e-3, pull-back at 1e-3 <d>):
-    # the pull-back fires at many steps (docs/solver.md, "At rest"). Its work is booked as work_correction,
+    # a jammed packing held at its pressure with the old default (change rule at 1e-3 without the reduction
+    # condition, pull-back at 1e-3 <d>): the pull-back fires at many steps (docs/solver.md, "At rest"). Its work
+    # is booked as work_correction,
     # so the inelastic dissipation never decreases (it did before: the pull-back's energy appeared as
     # negative increments) and the energy balance closes with the correction's work on the input side.
     import pandas as pd
@@ -129,17 +130,28 @@ def test_pull_back_energy_is_booked_not_negative_dissipation(packed_state, tmp_p
     from cdsim.run import run_case
 
     p0 = 1.0e4
-    d = case_dict(simulation={"dimension": 2, "dt": 2e-4, "seed": 7}, contact={"friction": 0.3},
-                  solver={"tolerance": 1e-3, "criterion": "quad", "max_iterations": 1000},
-                  output={"log_every": 1})
-    d["particles"] = {"from": str(packed_state[2] / "checkpoint.h5")}
-    d["cell"] = {}
-    d["stages"] = [{"name": "hold", "until": {"steps": 400},
-                    "control": {"xx": {"stress": p0}, "yy": {"stress": p0}, "xy": {"stress": 0.0}}}]
-    case = case_from_dict(d)
-    res = run_case(case, tmp_path / "run")
-    assert res.exit_code == 0, res.message
-    log = pd.read_csv(tmp_path / "run" / "log.csv")
+
+    def hold(reduction, folder):
+        d = case_dict(simulation={"dimension": 2, "dt": 2e-4, "seed": 7}, contact={"friction": 0.3},
+                      solver={"tolerance": 1e-3, "criterion": "quad", "max_iterations": 1000,
+                              "reduction": reduction},
+                      output={"log_every": 1})
+        d["particles"] = {"from": str(packed_state[2] / "checkpoint.h5")}
+        d["cell"] = {}
+        d["stages"] = [{"name": "hold", "until": {"steps": 400},
+                        "control": {"xx": {"stress": p0}, "yy": {"stress": p0}, "xy": {"stress": 0.0}}}]
+        case = case_from_dict(d)
+        res = run_case(case, folder)
+        assert res.exit_code == 0, res.message
+        return case, pd.read_csv(folder / "log.csv")
+
+    # the present default (reduction "auto": 0.1 in this stage, which imposes no motion) keeps the packing at
+    # rest: the pull-back never fires (measured: work_correction 0 over the 400 steps), so it creates no energy
+    _, log_auto = hold("auto", tmp_path / "auto")
+    assert log_auto["work_correction"].iloc[-1] == 0.0
+    assert abs(log_auto["packing_fraction"].iloc[-1] - log_auto["packing_fraction"].iloc[0]) < 1e-4
+    # the old default (the change rule alone, reduction 0) creeps, and its pull-back fires at many steps
+    case, log = hold(0.0, tmp_path / "run")
     assert log["work_correction"].iloc[-1] > 0.0           # the pull-back did fire
     inc = np.diff(np.r_[0.0, log["dissipation_inelastic"].to_numpy()])
     turnover = abs(log["work_stress"].iloc[-1]) + log["dissipation_inelastic"].iloc[-1]
@@ -154,7 +166,8 @@ def test_pull_back_energy_is_booked_not_negative_dissipation(packed_state, tmp_p
 def test_converged_solve_keeps_overlaps_within_the_allowance():
     """The allowance is a bound of a converged solve: a row of touching disks hit at one end (e_n = 0) with a
     loose stopping rule (change rule at 0.3) stops after a few sweeps, while the impact has not yet reached the
-    far end, leaving the last contacts closing by far more than the allowance within the step. With the bound
+    far end, leaving the last contacts closing by far more than the allowance within the step (the reduction
+    condition off: in this fixed cell its "auto" would take 0.1 and sweep on by itself). With the bound
     the solve sweeps on until no end-of-step overlap passes it; without it (the bound off) the same step ends
     deeper than the allowance, so the check below can fail."""
     from cdsim.initial import state_from_arrays
@@ -172,7 +185,7 @@ def test_converged_solve_keeps_overlaps_within_the_allowance():
                          cell={"h": [[40.0, 0.0], [0.0, 10.0]]}, contact={"friction": 0.0},
                          simulation={"dimension": 2, "dt": dt, "seed": 1},
                          solver={"tolerance": 0.3, "criterion": "quad", "max_iterations": 5000,
-                                 "overlap_tolerance": DELTA})
+                                 "overlap_tolerance": DELTA, "reduction": 0.0})
         stp = stepper_for(case, st)
         if not bound_on:
             stp.overlap_bound = np.inf

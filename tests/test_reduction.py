@@ -115,6 +115,50 @@ def test_apgd_ignores_the_reduction():
     assert stp.reduction == 0.5
 
 
+def test_auto_reduction_follows_the_stage_drive():
+    # solver.reduction = "auto" (the default): AUTO_REDUCTION in a stage that imposes no motion (stress control,
+    # strain rates 0: compressions, holds), 0 in a driven one (a nonzero strain rate, a wall at a nonzero imposed
+    # velocity), whatever the stage before it; a number, the case's or the stage's, is taken as given
+    from helpers import case_dict
+
+    from cdsim.config import case_from_dict
+    from cdsim.control import stage_control
+    from cdsim.initial import initial_state
+    from cdsim.step import AUTO_REDUCTION, Stepper
+    from cdsim.walls import WallControl
+
+    assert 0.0 < AUTO_REDUCTION < 1.0
+    press = {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}
+    shear = {"xx": {"strain_rate": 0.0}, "yy": {"stress": 1e4}, "xy": {"strain_rate": 1.0}}
+    held = {"xx": {"strain_rate": 0.0}, "yy": {"strain_rate": 0.0}, "xy": {"strain_rate": 0.0}}
+    stages = [{"until": {"steps": 1}, "control": c} for c in (press, shear, held, shear)]
+    stages[3]["solver"] = {"reduction": 0.05}
+
+    def per_stage(solver):
+        case = case_from_dict(case_dict(solver=solver, stages=stages))
+        st = initial_state(case)
+        stp = Stepper(case, st)
+        if "reduction" not in solver:
+            assert stp.reduction == 0.0   # "auto" before any stage: no stage to judge
+        out = []
+        for k in range(len(stages)):
+            stp.set_stage(*stage_control(case, k, st.radius, st.cell_mass), solver=case.stage_solver(k))
+            out.append(stp.reduction)
+        return out
+
+    assert per_stage({}) == [AUTO_REDUCTION, 0.0, AUTO_REDUCTION, 0.05]
+    assert per_stage({"reduction": 0.0}) == [0.0, 0.0, 0.0, 0.05]
+    assert per_stage({"reduction": 0.2}) == [0.2, 0.2, 0.2, 0.05]
+    assert per_stage({"method": "apgd"}) == [0.0, 0.0, 0.0, 0.0]    # apgd takes none (the stage's 0.05 too)
+    # walls: a degree of freedom at a nonzero imposed velocity drives; stress-controlled ones and walls held at
+    # velocity 0 do not
+    stress = np.array([[False, False], [True, False]])
+    assert not WallControl(stress, np.array([[0.0, 0.0], [1e4, 0.0]])).imposes_motion
+    assert WallControl(stress, np.array([[0.0, 0.0], [1e4, 0.01]])).imposes_motion
+    assert WallControl(stress, np.array([[0.0, -0.01], [1e4, 0.0]])).imposes_motion
+    assert not WallControl(~stress, np.array([[5.0, 3.0], [0.0, 2.0]])).imposes_motion
+
+
 def held_at_rest(packed_state, solver, steps):
     """The jammed packing of the packed_state fixture (compressed to a kinetic energy of 1e-8 p <d>^2 per grain)
     held under the same stress control at dt = 0.5 t_i: the step reports and the packing-fraction drift."""
@@ -133,7 +177,7 @@ def test_the_error_at_rest_grows_from_step_to_step_without_the_condition(packed_
     # made it: the residual doubles every step (measured: 1.5e-7, 2.7e-7, 4.9e-7, ... 1.8e-4 after 12 steps)
     # until it reaches the rule's own level, and the packing creeps (+4.8e-3 in 60 steps). With the condition at
     # 0.05 the residual stays at the floor's level (5-6e-8, one step at 7.7e-7 over 60 steps), phi within 1e-6.
-    plain, drift_plain = held_at_rest(packed_state, {"tolerance": 1e-3}, 60)
+    plain, drift_plain = held_at_rest(packed_state, {"tolerance": 1e-3, "reduction": 0.0}, 60)
     res = np.array([r.residual for r in plain])
     assert all(r.iterations == 2 for r in plain[:8])
     assert np.all(res[1:9] / res[:8] > 1.5)          # geometric growth, step after step
