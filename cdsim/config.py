@@ -272,9 +272,10 @@ class Solver(_Model):
         "auto", description="nlgs only: a solve that meets its rule stops only once its residual velocity (the flow "
                             "rule's measure) is at most reduction x the warm start's, or within the flow rule's bound "
                             "at 1e-4; without it the error of a warm-started solve at rest grows from step to step "
-                            "(docs/solver.md, \"The reduction condition\"); 0 = off; auto = 0.1 in a stage that "
-                            "imposes no motion (no strain-controlled component at a nonzero rate, no wall at a "
-                            "nonzero imposed velocity: compressions, holds), 0 in a driven one (a shear)"
+                            "(docs/solver.md, \"The reduction condition\"); 0 = off; auto = 0.1 (0.03 for frictionless "
+                            "grains) in a stage that imposes no motion (no strain-controlled component at a nonzero "
+                            "rate, no wall at a nonzero imposed velocity: compressions, holds), 0 in a driven one "
+                            "(a shear)"
     )
     overlap_correction: Literal["velocity", "position"] = Field(
         "velocity", description="how an overlap deeper than half the allowance is removed: velocity = a separation "

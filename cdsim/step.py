@@ -51,8 +51,11 @@ REDUCTION_FLOOR_FLOW = 1.0e-4
 #: cell component at rate 0, no wall moved at an imposed velocity: compressions, holds, settling), where a packing
 #: must come to rest and the warm-started error otherwise grows from step to step; none in a driven stage (a
 #: shear), where the error does not build up and the condition costs what a tighter tolerance costs
-#: (docs/solver.md, "The reduction condition")
+#: (docs/solver.md, "The reduction condition"). The error stays bounded when the reduction times the growth of
+#: the residual from one step's end to the next step's warm start is below 1: that growth is ~2 with friction
+#: (AUTO_REDUCTION) and 16-33 without (measured at rest, 10^3 disks), hence the frictionless value
 AUTO_REDUCTION = 0.1
+AUTO_REDUCTION_FRICTIONLESS = 0.03
 
 
 def flow_bound(tau: float, n: int, C: Contacts, ke_t: float, mass: np.ndarray, L: np.ndarray, d_mean: float,
@@ -260,8 +263,9 @@ class Stepper:
 
     def stage_reduction(self) -> float:
         """The reduction condition this stage's solves take: solver.reduction as given, or for "auto"
-        AUTO_REDUCTION when the stage imposes no motion (no strain-controlled cell component at a nonzero rate,
-        no wall at a nonzero imposed velocity) and 0 when it does, or before any stage is set."""
+        AUTO_REDUCTION (AUTO_REDUCTION_FRICTIONLESS for frictionless grains) when the stage imposes no motion (no
+        strain-controlled cell component at a nonzero rate, no wall at a nonzero imposed velocity) and 0 when it
+        does, or before any stage is set."""
         setting = self.reduction_setting
         if setting != "auto":
             return float(setting)
@@ -270,7 +274,9 @@ class Stepper:
             return 0.0
         walls = getattr(self, "wall_control", None)
         driven = control.imposes_motion or (walls is not None and walls.imposes_motion)
-        return 0.0 if driven else AUTO_REDUCTION
+        if driven:
+            return 0.0
+        return AUTO_REDUCTION if self.tangential else AUTO_REDUCTION_FRICTIONLESS
 
     def volume(self, st: SimState) -> float:
         """The volume the stress and the packing fraction refer to: the cell's, or the layer between the walls."""

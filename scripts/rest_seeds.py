@@ -29,14 +29,14 @@ P0, RHO, D_MEAN, N = 1.0e4, 2600.0, 2.0e-3, 100
 T_I = D_MEAN * math.sqrt(RHO / P0)
 
 
-def rest_test_case(seed: int, solver: dict) -> dict:
-    """The case of tests/test_flow_rule.py's rest test with another seed and solver table."""
+def rest_test_case(seed: int, solver: dict, friction: float = 0.3) -> dict:
+    """The case of tests/test_flow_rule.py's rest test with another seed, solver table (and friction)."""
     ctl = {"xx": {"stress": P0}, "yy": {"stress": P0}, "xy": {"stress": 0.0}}
     return {
         "simulation": {"dimension": 2, "seed": seed, "dt": 0.2 * T_I},
         "particles": {"count": N, "density": RHO,
                       "radius": {"distribution": "uniform", "min": 0.8e-3, "max": 1.2e-3}},
-        "contact": {"friction": 0.3},
+        "contact": {"friction": friction},
         "cell": {"packing_fraction": 0.5},
         "solver": dict({"max_iterations": 5000}, **solver),
         "output": {"log_every": 10, "snapshot_every": 0, "checkpoint_every": 0},

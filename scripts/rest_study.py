@@ -39,6 +39,7 @@ SETTINGS = {
     # the default rule with the reduction condition (solver.reduction)
     "quad-red1e-1": {"criterion": "quad", "tolerance": 1e-3, "reduction": 0.1},
     "quad-red5e-2": {"criterion": "quad", "tolerance": 1e-3, "reduction": 0.05},
+    "quad-red3e-2": {"criterion": "quad", "tolerance": 1e-3, "reduction": 0.03},
     # the default rule with 20 sweeps at least (min_iterations): more sweeps per step do not stop the growth
     "quad-min20": {"criterion": "quad", "tolerance": 1e-3, "min_iterations": 20},
     "quad-position": {"criterion": "quad", "tolerance": 1e-3, "overlap_correction": "position"},

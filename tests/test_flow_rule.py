@@ -93,8 +93,9 @@ def test_flow_rule_resume_is_bitwise(tmp_path):
     assert_interrupted_run_resumes_bitwise(d, tmp_path, 517)
 
 
-@pytest.mark.parametrize("solver", [{"criterion": "flow", "tolerance": 1e-4}, {}], ids=["flow1e-4", "default"])
-def test_packing_at_rest_stays_at_rest(tmp_path, solver):
+@pytest.mark.parametrize("solver, friction", [({"criterion": "flow", "tolerance": 1e-4}, 0.3), ({}, 0.3), ({}, 0.0)],
+                         ids=["flow1e-4", "default", "default-frictionless"])
+def test_packing_at_rest_stays_at_rest(tmp_path, solver, friction):
     # the rest test: a packing (100 disks, mu = 0.3) compressed by stress control at dt = 0.2 t_i comes
     # to rest (the equilibrium rule), then 10^4 steps at dt = 0.5 t_i (t_i = <d> sqrt(rho / p)) keep every
     # logged kinetic energy below the equilibrium threshold and the packing fraction within 1e-4. The flow rule
@@ -105,7 +106,10 @@ def test_packing_at_rest_stays_at_rest(tmp_path, solver):
     # seven at 1e-3 came from another protocol and older code). The default, the change rule with the reduction
     # condition "auto" (0.1 in these two stages, which impose no motion: solver.reduction, tests/test_reduction.py),
     # passes on seven of seven too (largest drift 7.1e-5, kinetic energy at most 0.17 of the threshold) at 72 sweeps
-    # per step in the compression against the flow rule's 968.
+    # per step in the compression against the flow rule's 968. Frictionless, the default takes the condition at
+    # 0.03 (AUTO_REDUCTION_FRICTIONLESS: at 0.1 frictionless holds crept): seed 5 at rest after 132 compression
+    # steps, kinetic energy at most 0.12 of the threshold, drift 6.6e-5, at 710 and 352 sweeps per step; the
+    # change rule alone never met the equilibrium rule (3000 steps), at 0.1 the hold failed (KE 17x, 3.8e-4).
     import pandas as pd
     from helpers import load_script
 
@@ -115,7 +119,7 @@ def test_packing_at_rest_stays_at_rest(tmp_path, solver):
     # the scene is the one scripts/rest_seeds.py runs over seeds: one builder for both
     rs = load_script("rest_seeds")
     p0, d_mean = rs.P0, rs.D_MEAN
-    case = case_from_dict(rs.rest_test_case(5, solver))
+    case = case_from_dict(rs.rest_test_case(5, solver, friction))
     res = run_case(case, tmp_path / "run")
     assert res.exit_code == 0, res.message
     log = pd.read_csv(tmp_path / "run" / "log.csv")

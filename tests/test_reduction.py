@@ -116,7 +116,8 @@ def test_apgd_ignores_the_reduction():
 
 
 def test_auto_reduction_follows_the_stage_drive():
-    # solver.reduction = "auto" (the default): AUTO_REDUCTION in a stage that imposes no motion (stress control,
+    # solver.reduction = "auto" (the default): AUTO_REDUCTION (frictionless grains: AUTO_REDUCTION_FRICTIONLESS) in a
+    # stage that imposes no motion (stress control,
     # strain rates 0: compressions, holds), 0 in a driven one (a nonzero strain rate, a wall at a nonzero imposed
     # velocity), whatever the stage before it; a number, the case's or the stage's, is taken as given
     from helpers import case_dict
@@ -124,18 +125,18 @@ def test_auto_reduction_follows_the_stage_drive():
     from cdsim.config import case_from_dict
     from cdsim.control import stage_control
     from cdsim.initial import initial_state
-    from cdsim.step import AUTO_REDUCTION, Stepper
+    from cdsim.step import AUTO_REDUCTION, AUTO_REDUCTION_FRICTIONLESS, Stepper
     from cdsim.walls import WallControl
 
-    assert 0.0 < AUTO_REDUCTION < 1.0
+    assert 0.0 < AUTO_REDUCTION_FRICTIONLESS < AUTO_REDUCTION < 1.0
     press = {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}
     shear = {"xx": {"strain_rate": 0.0}, "yy": {"stress": 1e4}, "xy": {"strain_rate": 1.0}}
     held = {"xx": {"strain_rate": 0.0}, "yy": {"strain_rate": 0.0}, "xy": {"strain_rate": 0.0}}
     stages = [{"until": {"steps": 1}, "control": c} for c in (press, shear, held, shear)]
     stages[3]["solver"] = {"reduction": 0.05}
 
-    def per_stage(solver):
-        case = case_from_dict(case_dict(solver=solver, stages=stages))
+    def per_stage(solver, friction=0.3):
+        case = case_from_dict(case_dict(solver=solver, stages=stages, contact={"friction": friction}))
         st = initial_state(case)
         stp = Stepper(case, st)
         if "reduction" not in solver:
@@ -147,6 +148,9 @@ def test_auto_reduction_follows_the_stage_drive():
         return out
 
     assert per_stage({}) == [AUTO_REDUCTION, 0.0, AUTO_REDUCTION, 0.05]
+    # frictionless grains: the smaller reduction (their residual grows 16-33x from one step's end to the next
+    # warm start at rest, against ~2x with friction)
+    assert per_stage({}, friction=0.0) == [AUTO_REDUCTION_FRICTIONLESS, 0.0, AUTO_REDUCTION_FRICTIONLESS, 0.05]
     assert per_stage({"reduction": 0.0}) == [0.0, 0.0, 0.0, 0.05]
     assert per_stage({"reduction": 0.2}) == [0.2, 0.2, 0.2, 0.05]
     assert per_stage({"method": "apgd"}) == [0.0, 0.0, 0.0, 0.0]    # apgd takes none (the stage's 0.05 too)
