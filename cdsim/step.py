@@ -145,6 +145,9 @@ class Stepper:
         self.alert_fixed = None if det.alert == "auto" else float(det.alert)
         self.alert_floor = ALERT_FLOOR * rmean
         self.v_shape = state.v.shape
+        # the stage's controls (set_stage); before one, "auto" settings have no stage to judge (stage_reduction)
+        self.control: CellControl | None = None
+        self.wall_control: WallControl | None = None
         self.configure_solver(sv)
         self.detector = Detector(self.dim, state.n, threads=self.threads)
         self.inv_mass = state.inv_mass
@@ -160,7 +163,6 @@ class Stepper:
         self.contacts = Contacts.allocate(self.dim, max(16, 3 * n), False)
         self.apgd_work = None   # cpu_phases.APGDWork, sized with the contact capacity (method apgd)
         self.anderson_work = None   # anderson.AndersonWork, sized with the contact capacity (acceleration)
-        self.control: CellControl | None = None
         self.dt = float(case.simulation.dt)
         # gravity (simulation.gravity, cases with walls only): a kick dt g of the free velocities
         g = case.simulation.gravity
@@ -169,7 +171,6 @@ class Stepper:
         # N, N + 1, with a per-axis inverse mass and a per-contact friction coefficient (core/bodies.py); a scene
         # without walls solves on the state's own arrays, with the kernels it always ran
         self.walls_on = case.walls is not None
-        self.wall_control: WallControl | None = None
         # the mobile grains: all of them, but rough walls' glued grains, the last ones (cdsim/walls.py); glued
         # grains are immovable in the narrow phase's W and become their wall's body in the solve
         self.nm = n if state.walls is None else int(state.walls.n_mobile)
@@ -269,10 +270,9 @@ class Stepper:
         setting = self.reduction_setting
         if setting != "auto":
             return float(setting)
-        control = getattr(self, "control", None)
+        control, walls = self.control, self.wall_control
         if control is None:
             return 0.0
-        walls = getattr(self, "wall_control", None)
         driven = control.imposes_motion or (walls is not None and walls.imposes_motion)
         if driven:
             return 0.0
