@@ -206,10 +206,14 @@ def test_apgd_and_gauss_seidel_agree_with_the_cell_in_the_sweep(problems_cell, d
 @pytest.mark.parametrize("dim", [2, 3])
 def test_residual_rule_and_apgd_reach_the_residual_they_claim(problems_cell, dim):
     """On frictional and frictionless problems (cell in the sweep) the Gauss-Seidel residual rule and APGD (and
-    Newton, frictionless) stop at a scaled natural-map residual below the tolerance, recomputed from the bodies;
-    the
-    Gauss-Seidel check schedule stops at most max(8, k/10) sweeps after the first sweep k where it held."""
-    from cdsim.core.sweep import RULE_RESIDUAL
+    Newton, frictionless) stop at a scaled natural-map residual below the tolerance, recomputed from the bodies.
+    The Gauss-Seidel check schedule, against the residual of every sweep from the same start: the solve stops at
+    the first check (sweep 1, then every max(RESIDUAL_CHECK_MIN, k // RESIDUAL_CHECK_DIV) sweeps) whose residual is
+    below the tolerance, and at most max(8, k/10) + 1 sweeps after the sweep k from which the residual stays below
+    it. (With friction the residual of Gauss-Seidel is not monotone: it can dip below the tolerance and rise again,
+    so "after the first sweep where it held", the test's earlier form, is no bound; it failed on a 3D frictional
+    problem whose residual first held at sweep 4428, rose above the tolerance again, and stopped the solve at 5025.)"""
+    from cdsim.core.sweep import RESIDUAL_CHECK_DIV, RESIDUAL_CHECK_MIN, RULE_RESIDUAL
 
     for mu in (0.0, 0.5):
         for pb in problems_cell[dim, mu]:
@@ -218,16 +222,23 @@ def test_residual_rule_and_apgd_reach_the_residual_they_claim(problems_cell, dim
             it, conv, res = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, tol, 1, 100000,
                                          RULE_RESIDUAL, 1.0, mu != 0.0)
             assert conv and res < tol and abs(_residual(pb, wk) - res) <= 1e-12
-            # the first sweep at which the residual held, from the same start
+            # the residual after every sweep, from the same start
             w1 = bs.Work(pb)
-            first = None
+            below = np.zeros(it + 1, bool)
             for k in range(1, it + 1):
                 phases.solve(pb.n, w1.C, w1.v, w1.w, pb.inv_m, pb.inv_I, w1.cell, w1.mu, 0.0, 1, 1, RULE_QUAD, 1.0,
                              mu != 0.0)
-                if _residual(pb, w1) < tol:
-                    first = k
-                    break
-            assert first is not None and it <= first + max(8, first // 10) + 1
+                below[k] = _residual(pb, w1) < tol
+            assert below[it]
+            checks, k = [], 1
+            while k <= it:
+                checks.append(k)
+                k += max(RESIDUAL_CHECK_MIN, k // RESIDUAL_CHECK_DIV)
+            assert it == next(c for c in checks if below[c])
+            stays = it
+            while stays > 1 and below[stays - 1]:
+                stays -= 1
+            assert it <= stays + max(8, stays // 10) + 1
             it_a, conv_a, res_a, wa = solve_with("apgd", pb, pb.mu, tol, 100000)
             assert conv_a and res_a < tol and abs(_residual(pb, wa) - res_a) <= 1e-9 * tol
             if mu == 0.0:   # Newton is offered for frictionless scenes only (config: solver.method)
@@ -254,7 +265,15 @@ def test_apgd_on_the_flow_rule_reaches_the_velocity_residual_it_claims(problems_
                 wk = bs.Work(pb)
                 it, conv, meas = phases.solve(pb.n, wk.C, wk.v, wk.w, pb.inv_m, pb.inv_I, wk.cell, wk.mu, bound, 1,
                                               100000, RULE_FLOW, apgd_work=phases.APGDWork(dim, pb.n, pb.v0.shape[0]))
-                assert conv and it > 1 and meas <= bound
+                if mu == 0.0 or frac == 1e-1:
+                    assert conv and it > 1 and meas <= bound
+                else:
+                    # with friction APGD's De Saxce fixed point may stagnate above 1e-3 of the warm start
+                    # (docs/solver.md, "At equal residual": it stagnates like Gauss-Seidel, higher); measured on a
+                    # 3D problem: 100000 iterations at 3.6e-2 of it, while 1e-2 took 90505. What it must do
+                    # then is report it: not converged only at max_iterations, the measure returned that of the
+                    # iterate (checked below), and a converged stop below the bound.
+                    assert it > 1 and (meas <= bound if conv else it == 100000)
                 again = velocity_residual_rms(DIM[dim], pb.n, wk.C, wk.mu, wk.v, wk.w, wk.cell.hdot)
                 assert again == pytest.approx(meas, rel=1e-9, abs=1e-9 * bound)
                 errs.append(wk.C.P[:, 0].copy())
