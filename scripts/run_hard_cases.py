@@ -403,7 +403,8 @@ def case_polydisperse(size: str, root: Path, name: str = "polydisperse_ratio10",
         figure(o.name, "coordination of the large grains", float(z[large].mean()) if len(large) else float("nan")),
         figure(o.name, "final packing fraction", float(s["phi"][-1])),
         check(o.name, "steps at max_iterations (all in the jamming transient)", int((s["converged"] == 0).sum()),
-              "< 5 % of steps", (s["converged"] == 0).mean() < 0.05),
+              "< 5 % of steps", (s["converged"] == 0).mean() < 0.05,
+              known=POLY_2D_CONVERGENCE if size == "full" and o.case.dim == 2 else ""),
         *energy_checks(o, 0, "compression", rate_limited_too=True),
         *(checks_3d(o, 0) if o.case.dim == 3 else []),
         wall(o),
@@ -801,6 +802,10 @@ def case_max_iter(size: str, root: Path) -> list[Check]:
 POLY_3D_TRANSIENT = ("solver limitation (finding 10, finding 2 in 3D): in the jamming transient the 1000x lighter "
                      "small spheres are squeezed between large ones in steps at max_iterations and overlap up to "
                      "12-14 % of their diameter for a step before the pull-back; < 1 % at rest")
+POLY_2D_CONVERGENCE = ("solver limitation (finding 12): since the overlap allowance became a bound of the solve "
+                       "(f6fb146) the plain Gauss-Seidel leaves 2.7-8.9 % of this case's steps unconverged over "
+                       "seeds 1-5 (before: 1.6-2.9 %); the shipped seed 3: 36 of 539. With solver.acceleration = "
+                       "\"anderson\": 0-1 steps on every seed")
 MU_CONVERGENCE_3D = ("Gauss-Seidel convergence in 3D with friction (finding 7): most steps of the frictional "
                      "3D shear stop at max_iterations = 2000 at solver.tolerance = 1e-4")
 
