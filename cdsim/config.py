@@ -277,6 +277,12 @@ class Solver(_Model):
                             "rate, no wall at a nonzero imposed velocity: compressions, holds), 0 in a driven one "
                             "(a shear)"
     )
+    non_growth: bool = Field(
+        False, description="nlgs, with a reduction (auto or a number) in the stage: near rest (the grains' kinetic "
+                           "energy within 10x the equilibrium threshold) a solve also stops no higher than the "
+                           "residual velocity the previous step ended with, never asking for less than 0.03 (or the "
+                           "reduction, if smaller) x the warm start's (docs/solver.md, \"The non-growth clause\")"
+    )
     overlap_correction: Literal["velocity", "position"] = Field(
         "velocity", description="how an overlap deeper than half the allowance is removed: velocity = a separation "
                                 "velocity in the contact law (it stays in the grains as kinetic energy); position = "
@@ -469,6 +475,7 @@ class StageSolver(_Model):
     overlap_tolerance: Literal["auto"] | NonNegFloat | None = None
     overlap_correction: Literal["velocity", "position"] | None = None
     reduction: Reduction | None = None
+    non_growth: bool | None = None
 
     @model_validator(mode="before")
     @classmethod

@@ -75,7 +75,7 @@ def warm_start(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody) -> None:
 
 def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, max_it, rule, relax=1.0,
           tangential=True, order=None, symmetric=False, blocks=None, kernel=None, apgd_work=None, newton=False,
-          dt=0.0, bound=np.inf, anderson_work=None, reduction=0.0, res_floor=0.0):
+          dt=0.0, bound=np.inf, anderson_work=None, reduction=0.0, res_floor=0.0, res_prev=np.inf):
     """Nonlinear Gauss-Seidel (cdsim/core/sweep.py). order: a contact permutation (default: the contact order);
     blocks: (bstart, nblocks, part) of sweep.strip_blocks for the strip-parallel sweep (nblocks > 1; one block
     is the serial sweep over order); kernel: the sweep kernel, None or d the d-specialised one, 0 the generic
@@ -86,7 +86,8 @@ def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, m
     a Gauss-Seidel solve stopping before max_it keeps every end-of-step overlap within (sweep.solve; inf: none;
     the APGD and Newton solves do not take one). anderson_work: an AndersonWork (cdsim/core/anderson.py) for
     Anderson acceleration of the Gauss-Seidel solve (not with RULE_ERROR), None for plain sweeps. reduction,
-    res_floor [m/s]: the reduction condition of a Gauss-Seidel solve (sweep.solve; reduction 0: off). Returns
+    res_floor [m/s], res_prev [m/s]: the reduction condition of a Gauss-Seidel solve and the non-growth clause of
+    its "auto" setting (sweep.solve; reduction 0: off; res_prev inf: no clause). Returns
     (iterations, converged, the rule's last value).
 
     The variant reaches sweep.solve as argument TYPES (None or not: see there), so that numba compiles, and
@@ -119,7 +120,7 @@ def solve(n, C: Contacts, v, w, inv_m, inv_I, cell: CellBody, mu, tol, min_it, m
         raise ValueError("Anderson acceleration does not take the error rule (its estimate assumes plain sweeps)")
     return sweep.solve(n, contact.DIM[d], reference, perm, True if symmetric else None, bstart, nblocks, part, C, v,
                        w, inv_m, inv_I, cell, mu, relax, tangential, tol, min_it, max_it, int(rule), float(dt),
-                       float(bound), anderson_work, float(reduction), float(res_floor))
+                       float(bound), anderson_work, float(reduction), float(res_floor), float(res_prev))
 
 
 class APGDWork:

@@ -6,6 +6,7 @@ object (cdsim/io/checkpoint.py) and a resumed run equals the uninterrupted one.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -148,6 +149,9 @@ class SimState:
     stage_step: int = 0
     stage_time: float = 0.0
     dt_prev: float = 0.0
+    # the residual velocity [m/s] the last solve ended with under solver.non_growth (the clause of the next one,
+    # sweep.solve res_prev); inf after a solve without it
+    res_prev: float = math.inf
     n_remaps: int = 0
     n_rebuilds: int = 0
     eq_hold: int = 0

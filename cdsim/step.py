@@ -28,7 +28,7 @@ from cdsim.config import Case
 from cdsim.control import CellControl
 from cdsim.core import anderson
 from cdsim.core.cellbody import clip_cell_rate
-from cdsim.core.contact import PULL_BACK_FRACTION
+from cdsim.core.contact import DIM, PULL_BACK_FRACTION, velocity_residual_rms
 from cdsim.core.sweep import RULES, strip_blocks
 from cdsim.detect import Detector, unlisted_gap_bound
 from cdsim.state import Contacts, Energy, SimState, grain_volume
@@ -56,6 +56,13 @@ REDUCTION_FLOOR_FLOW = 1.0e-4
 #: (AUTO_REDUCTION) and 16-33 without (measured at rest, 10^3 disks), hence the frictionless value
 AUTO_REDUCTION = 0.1
 AUTO_REDUCTION_FRICTIONLESS = 0.03
+#: the non-growth clause (solver.non_growth; sweep.solve res_prev): a solve's residual velocity also at most the
+#: previous solve's end residual (never below min(sweep.REDUCTION_MIN, reduction) x the warm start's), while the
+#: grains' fluctuating kinetic energy is within this factor of the rest threshold (FLOW_REST_KINETIC p <d>^d per
+#: grain). The growth of the residual from one step's end to the next warm start rises with the time step: ~10 at
+#: 0.2 t_i, ~15 at 0.5 t_i with friction (10^3 disks), so 0.1 alone lets a packing at rest consolidate once the time
+#: step is raised (docs/solver.md, "The non-growth clause": why it is not part of "auto")
+NON_GROWTH_KINETIC = 10.0
 
 
 def flow_bound(tau: float, n: int, C: Contacts, ke_t: float, mass: np.ndarray, L: np.ndarray, d_mean: float,
@@ -72,15 +79,21 @@ def flow_bound(tau: float, n: int, C: Contacts, ke_t: float, mass: np.ndarray, L
     A contact's velocity error is then a fraction tau of how fast things move, and at rest a fraction tau of
     the equilibrium threshold's speed: a packing at rest does not creep (docs/solver.md, "At rest"); per
     contact, so that light grains (small effective masses) are held to the same speed as heavy ones."""
+    return tau * max(flow_speeds(n, C, ke_t, mass, L, d_mean, V, dt))
+
+
+def flow_speeds(n: int, C: Contacts, ke_t: float, mass: np.ndarray, L: np.ndarray, d_mean: float, V: float,
+                dt: float) -> tuple[float, float, float]:
+    """(v_fluct, v_strain, v_rest) of flow_bound (all 0 without contacts)."""
     if n == 0:
-        return 0.0
+        return 0.0, 0.0, 0.0
     d = L.shape[0]
     v_fluct = float(np.sqrt(2.0 * ke_t / mass.sum()))
     v_strain = float(np.linalg.norm(L)) * d_mean
     pn = C.P[:n, 0]
     p_warm = float(np.dot(pn, C.gap[:n] + C.ri[:n] + C.rj[:n])) / (d * V * dt)
     v_rest = float(np.sqrt(2.0 * FLOW_REST_KINETIC * max(p_warm, 0.0) * d_mean ** d / mass.mean()))
-    return tau * max(v_fluct, v_strain, v_rest)
+    return v_fluct, v_strain, v_rest
 
 
 @dataclass
@@ -218,7 +231,8 @@ class Stepper:
         # the reduction condition (solver.reduction; Gauss-Seidel only: sweep.solve), "auto" resolved per stage
         # (stage_reduction), its floor set per step
         self.reduction_setting = sv.reduction if sv.method == "nlgs" else 0.0
-        self.reduction = self.stage_reduction()
+        self.non_growth = bool(sv.non_growth) and sv.method == "nlgs"
+        self.resolve_reduction()
         self.res_floor = 0.0
         rmean = 0.5 * self.d_mean
         # The allowance is a bound: no end-of-step overlap passes it once a solve stops before max_iterations (the
@@ -260,7 +274,13 @@ class Stepper:
             raise ValueError("a case with walls needs the stage's WallControl")
         if solver is not None:
             self.configure_solver(solver)
+        self.resolve_reduction()
+
+    def resolve_reduction(self) -> None:
+        """self.reduction (stage_reduction) and self.reduction_adaptive: whether the non-growth clause
+        (solver.non_growth, sweep.solve res_prev) applies: only where the stage's solves take a reduction."""
         self.reduction = self.stage_reduction()
+        self.reduction_adaptive = self.non_growth and self.reduction > 0.0
 
     def stage_reduction(self) -> float:
         """The reduction condition this stage's solves take: solver.reduction as given, or for "auto"
@@ -376,8 +396,16 @@ class Stepper:
         tol = (flow_bound(self.tol, n_act, C, ke_t0, st.mass[:nm], L0, self.d_mean, V, dt) if self.flow_rule
                else self.tol)
         self.step_tolerance = tol
-        self.res_floor = (flow_bound(REDUCTION_FLOOR_FLOW, n_act, C, ke_t0, st.mass[:nm], L0, self.d_mean, V, dt)
-                          if self.reduction > 0.0 else 0.0)
+        res_prev = np.inf
+        if self.reduction > 0.0:
+            speeds = flow_speeds(n_act, C, ke_t0, st.mass[:nm], L0, self.d_mean, V, dt)
+            self.res_floor = REDUCTION_FLOOR_FLOW * max(speeds)
+            # the non-growth clause (solver.non_growth) near rest only (the grains' fluctuating kinetic energy
+            # within NON_GROWTH_KINETIC x the rest threshold): in a flowing packing the residual may grow with the flow
+            if self.reduction_adaptive and speeds[0] ** 2 <= NON_GROWTH_KINETIC * speeds[2] ** 2:
+                res_prev = st.res_prev
+        else:
+            self.res_floor = 0.0
         B.warm_start(n_act, C, sv, sw, s_im, s_iI, cell)
         # ---- 5. nonlinear Gauss-Seidel, the cell one more body of the sweep
         if self.threads > 1:
@@ -389,7 +417,7 @@ class Stepper:
                                         self.tangential, order=self.perm[:n_act],
                                         blocks=(self.bstart, self.threads, self.part), dt=dt,
                                         bound=self.overlap_bound, anderson_work=self._anderson(C, st.v),
-                                        reduction=self.reduction, res_floor=self.res_floor)
+                                        reduction=self.reduction, res_floor=self.res_floor, res_prev=res_prev)
         elif self.method == "newton":
             iters, conv, crit = B.solve(n_act, C, sv, sw, s_im, s_iI, cell, s_mu,
                                         tol, self.min_it, self.max_it, self.rule, newton=True)
@@ -403,7 +431,12 @@ class Stepper:
                                         tol, self.min_it, self.max_it, self.rule, self.relax,
                                         self.tangential, dt=dt, bound=self.overlap_bound,
                                         anderson_work=self._anderson(C, sv), reduction=self.reduction,
-                                        res_floor=self.res_floor)
+                                        res_floor=self.res_floor, res_prev=res_prev)
+        if self.reduction_adaptive:
+            # the residual velocity this solve ends with: the next step's non-growth clause (sweep.solve res_prev)
+            st.res_prev = float(velocity_residual_rms(DIM[d], n_act, C, s_mu, sv, sw, cell.hdot))
+        else:
+            st.res_prev = np.inf
         hdot = cell.hdot
         rate_limited = bool(clip_cell_rate(hdot, cell.hdot_raw, cell.bound))
         # ---- report of the solved step

@@ -21,11 +21,13 @@ class RecordingBackend(types.ModuleType):
         self.__dict__.update({k: getattr(cpu_phases, k) for k in dir(cpu_phases)
                               if not k.startswith("__") and k != "solve"})
         self.records = []
+        self.res_prev = []
 
     def solve(self, n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it, *args, **kwargs):
         r0 = velocity_residual_rms(DIM[v.shape[1]], n, C, mu, v, w, cell.hdot) if n else 0.0
         out = cpu_phases.solve(n, C, v, w, inv_m, inv_I, cell, mu, tol, min_it, max_it, *args, **kwargs)
         self.records.append((r0, kwargs.get("reduction", 0.0), kwargs.get("res_floor", 0.0), out[0], max_it))
+        self.res_prev.append(kwargs.get("res_prev", np.inf))
         return out
 
 
@@ -192,3 +194,115 @@ def test_the_error_at_rest_grows_from_step_to_step_without_the_condition(packed_
     assert res_held.max() < 1e-5 < res[-30:].min()     # one spike of 13x the first step's, no growth:
     assert np.median(res_held[-30:]) < 2 * res_held[0]
     assert abs(drift_held) < 1e-5
+
+
+def test_the_non_growth_clause(packed_state):
+    # solver.non_growth = true adds the non-growth clause (sweep.solve res_prev) near rest: with "auto" a solve
+    # stops only once its residual velocity is at most max(min(0.1 x the warm start's, the previous solve's end
+    # residual), 0.03 x the warm start's, the floor); the Stepper keeps that end residual (SimState.res_prev, in
+    # the checkpoint) and passes it on while the grains' kinetic energy is within NON_GROWTH_KINETIC x the rest
+    # threshold. Off by default (res_prev inf), and a driven stage (no reduction) takes none.
+    from cdsim.core.sweep import REDUCTION_MIN
+    from cdsim.step import AUTO_REDUCTION, NON_GROWTH_KINETIC
+
+    t_i = 2e-3 * np.sqrt(2600.0 / 1e4)
+    control = {"xx": {"stress": 1e4}, "yy": {"stress": 1e4}, "xy": {"stress": 0.0}}
+    backend = RecordingBackend()
+    stp, st = stepper_on(packed_state, {"tolerance": 1e-3, "max_iterations": 20000, "non_growth": True}, control,
+                         0.5 * t_i, backend=backend)
+    assert stp.reduction_adaptive and stp.reduction == AUTO_REDUCTION and REDUCTION_MIN == 0.03
+    assert NON_GROWTH_KINETIC == 10.0
+    prev = np.inf
+    n_clause = 0
+    for _ in range(30):
+        assert st.res_prev == prev
+        rep = stp.step(st)
+        r0, red, floor, iters, max_it = backend.records[-1]
+        passed = backend.res_prev[-1]
+        # this packing is at rest (kinetic energy 1e-8 p <d>^2 per grain, the threshold's 1e-2): the clause holds
+        # at every step, with the previous step's end residual
+        assert passed == prev
+        assert iters < max_it
+        rms = velocity_residual_rms(DIM[2], rep.n_active, stp.contacts, stp.mu, st.v, st.w, st.hdot)
+        assert st.res_prev == rms
+        target = max(min(red * r0, prev), REDUCTION_MIN * r0, floor)
+        assert rms <= target * (1 + 1e-9), (rms, r0, prev, floor)
+        n_clause += prev < red * r0 and target > floor
+        prev = rms
+    assert n_clause > 0     # the clause, not the reduction alone, set some of these targets
+    # agitated to 100x the rest threshold (random velocities): no clause while it flows, the end residual kept
+    rng = np.random.default_rng(3)
+    threshold = 1e-6 * 1e4 * (2e-3) ** 2
+    kick = rng.normal(size=st.v.shape)
+    ke = 0.5 * np.sum(st.mass[:, None] * kick ** 2) / st.n
+    st.v[:] += kick * np.sqrt(100.0 * threshold / ke)
+    stp.step(st)
+    assert backend.res_prev[-1] == np.inf and np.isfinite(st.res_prev)
+    plain, st_plain = stepper_on(packed_state, {"tolerance": 1e-3}, control, 0.5 * t_i)
+    assert plain.reduction == AUTO_REDUCTION and not plain.reduction_adaptive
+    plain.step(st_plain)
+    assert st_plain.res_prev == np.inf
+    sheared, st_sh = sheared_stepper(packed_state, {"tolerance": 1e-3, "non_growth": True})
+    assert sheared.reduction == 0.0 and not sheared.reduction_adaptive
+    sheared.step(st_sh)
+    assert st_sh.res_prev == np.inf
+
+
+def test_raising_the_time_step_at_rest_keeps_the_kinetic_energy_down(tmp_path):
+    # 10^3 disks (mu = 0.5, the issue's rest scene: scripts/rest_study.py, seed 5) compressed by stress control at
+    # 0.2 t_i to the equilibrium rule, then held 150 steps at 0.5 t_i. Under the default ("auto": 0.1 in these
+    # stages) the residual grows ~15x from one step's end to the next warm start once the time step is raised,
+    # 0.1 x 15 > 1: it rises 1.5x per step, the kinetic energy reaches 18x the threshold and the packing
+    # consolidates by 1.35e-3. With solver.non_growth the kinetic energy stays within 2x the threshold and the
+    # consolidation is halved (+6.5e-4, in one rearrangement with two logged steps at max_iterations). Not "at
+    # rest" yet: over seeds 5-8 and 1500 steps it consolidates by 0.8e-4 to 1.8e-3 (default: 5.3e-4 to 3.6e-3),
+    # kinetic energy at most 0.2-3.9x the threshold (default: 8-18x); and the clause is not the default because
+    # on the 100-disk rest test it passes five seeds of seven where the default passes seven (docs/solver.md,
+    # "The non-growth clause").
+    import pandas as pd
+    from helpers import load_script
+
+    from cdsim.config import case_from_dict
+    from cdsim.run import run_case
+
+    rs = load_script("rest_study")
+    out = {}
+    for name, solver in (("non_growth", {"non_growth": True}), ("default", {})):
+        d = rs.case(2, 1000, 0.5, 5, solver, 3000, 150, tmp_path / name)
+        case = case_from_dict(d)
+        res = run_case(case, tmp_path / name / "run")
+        assert res.exit_code == 0, res.message
+        log = pd.read_csv(tmp_path / name / "run" / "log.csv")
+        comp, hold = log[log["stage_index"] == 0], log[log["stage_index"] == 1]
+        assert "stage_end:equilibrium" in comp["event"].iloc[-1]
+        threshold = rs.KIN_TOL * rs.P0 * rs.D_MEAN ** 2 * 1000
+        out[name] = (float((hold["packing_fraction"] - comp["packing_fraction"].iloc[-1]).abs().max()),
+                     float(hold["translational_energy"].max() / threshold))
+    assert out["default"][0] > 5e-4 and out["default"][1] > 3.0, out       # the mechanism
+    assert out["non_growth"][1] < 4.0 and out["non_growth"][1] < out["default"][1] / 3, out
+    assert out["non_growth"][0] < out["default"][0], out
+
+
+def test_non_growth_resumes_bitwise_and_reads_older_checkpoints(tmp_path):
+    # the clause's memory (SimState.res_prev) is in the checkpoint: the rest scene of the suite's rest test
+    # (100 disks, compressed to equilibrium, then held at 0.5 t_i), interrupted in its hold where the clause acts,
+    # resumes to the uninterrupted run bit for bit; a checkpoint without res_prev (written before it existed)
+    # loads with the SimState default (inf: no clause for the first solve)
+    import h5py
+    from helpers import load_script
+    from test_faults import assert_interrupted_run_resumes_bitwise
+
+    from cdsim.io.checkpoint import load_state
+
+    rs = load_script("rest_seeds")
+    d = rs.rest_test_case(5, {"non_growth": True})
+    d["stages"][1]["until"] = {"steps": 60}
+    d["output"] = dict(d["output"], checkpoint_every=25)
+    assert_interrupted_run_resumes_bitwise(d, tmp_path, 130)   # compression: 108 steps (seed 5)
+    ck = tmp_path / "ref" / "checkpoint.h5"
+    st, _ = load_state(ck)
+    assert np.isfinite(st.res_prev) and st.res_prev > 0.0
+    with h5py.File(ck, "a") as f:
+        del f.attrs["res_prev"]
+    st_old, _ = load_state(ck)
+    assert st_old.res_prev == np.inf

@@ -281,6 +281,10 @@ RULE_QUAD, RULE_MAX, RULE_ERROR, RULE_RESIDUAL, RULE_FLOW = 0, 1, 2, 3, 4
 RULES = {"quad": RULE_QUAD, "max": RULE_MAX, "error": RULE_ERROR, "residual": RULE_RESIDUAL, "flow": RULE_FLOW}
 #: the residual rule checks after k sweeps every max(RESIDUAL_CHECK_MIN, k // RESIDUAL_CHECK_DIV) sweeps: a check
 #: (contact.scaled_residual) costs about 0.6 sweep, so checking costs under 8 % of the solve
+#: the non-growth clause (solver.non_growth; solve: res_prev) never asks for more than this reduction of the warm
+#: start's residual velocity (AUTO_REDUCTION_FRICTIONLESS, cdsim/step.py: the reduction that holds frictionless
+#: packings, whose residual grows 16-33x from step to step)
+REDUCTION_MIN = 0.03
 RESIDUAL_CHECK_MIN = 8
 RESIDUAL_CHECK_DIV = 10
 #: a solve with an overlap bound that has met its rule but not the bound tests it again every
@@ -391,7 +395,7 @@ def sweep_blocks(dim, reference, bstart, nblocks, part, perm, C, v, w, inv_m, in
 @jit
 def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, inv_m, inv_I, cell, mu, relax,
           tangential, tol, min_it, max_it, rule, dt=0.0, bound=np.inf, anderson=None, reduction=0.0,
-          res_floor=0.0):
+          res_floor=0.0, res_prev=np.inf):
     """Nonlinear Gauss-Seidel to convergence: mutates C.P, v, w, cell.hdot, cell.hdot_raw.
 
     The variant is chosen by the TYPES of three arguments, which numba resolves when it compiles solve (dead
@@ -428,6 +432,12 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     grains, and the next warm start re-applies the impulse error that made it), unseen by the change rule until it
     reaches the rule's level (docs/solver.md, "The reduction condition"). Like the bound, counted as converged
     when the rule was met by max_it.
+    res_prev [m/s]: the non-growth clause (solver.non_growth; inf: off): the target is also at most res_prev (the
+    residual velocity the previous step's solve ended with), but never below min(REDUCTION_MIN, reduction) x that
+    of the warm start: max(min(reduction x r0, res_prev), min(REDUCTION_MIN, reduction) x r0, res_floor). A fixed
+    reduction keeps the error bounded only while it times the growth of the residual from one step's end to the
+    next warm start is below 1, and that growth rises with the time step (docs/solver.md, "The non-growth
+    clause").
     anderson: None, or an anderson.AndersonWork: Anderson acceleration (cdsim/core/anderson.py): after
     anderson.state[5] plain sweeps, one extrapolation every anderson.state[3] sweeps that did not stop the solve
     (the rules are checked on the swept iterate first; not with RULE_ERROR, whose estimate assumes Gauss-Seidel's
@@ -445,7 +455,11 @@ def solve(n, dim, reference, perm, symmetric, bstart, nblocks, part, C, v, w, in
     # (velocity_residual_rms) is at most max(reduction * the warm start's, res_floor)
     res_target = np.inf
     if reduction > 0.0:
-        res_target = max(reduction * velocity_residual_rms(dim, n, C, mu, v, w, cell.hdot), res_floor)
+        res_start = velocity_residual_rms(dim, n, C, mu, v, w, cell.hdot)
+        res_target = reduction * res_start
+        if res_prev < np.inf:
+            res_target = max(min(res_target, res_prev), min(REDUCTION_MIN, reduction) * res_start)
+        res_target = max(res_target, res_floor)
     guarded = bound < np.inf or res_target < np.inf
     change = np.empty(max_it if rule == RULE_ERROR else 0)
     next_check = ERROR_MIN_WINDOW + 1 if rule == RULE_ERROR else 1

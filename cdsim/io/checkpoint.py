@@ -25,7 +25,9 @@ FORMAT_VERSION = 2
 _PARTICLE_FIELDS = ("s", "v", "w", "radius", "mass", "inertia", "ids", "image", "disp")
 _CELL_FIELDS = ("h", "hdot", "T_acc", "h0_run", "h0_stage", "h_ref")
 _SCALARS = ("cell_mass", "step", "time", "stage", "stage_step", "stage_time", "dt_prev", "n_remaps",
-            "n_rebuilds", "eq_hold", "ke_stage0", "ke_run0")
+            "n_rebuilds", "eq_hold", "ke_stage0", "ke_run0", "res_prev")
+#: scalars that older checkpoints lack (read as the SimState default)
+_SCALARS_SINCE = ("res_prev",)
 
 
 class NotAStateError(ValueError):
@@ -123,6 +125,8 @@ def load_state(path: str | os.PathLike) -> tuple[SimState, dict]:
             pl.margin = float(g.attrs["margin"])
             scal = {}
             for k in _SCALARS:
+                if k in _SCALARS_SINCE and k not in f.attrs:
+                    continue    # a checkpoint written before this scalar existed: the SimState default
                 val = f.attrs[k]
                 scal[k] = val.item() if hasattr(val, "item") else val
             ens = {}
