@@ -11,6 +11,13 @@ All jit options live here:
 - fastmath is OFF everywhere: the Gauss-Seidel sweep relies on exact IEEE comparisons
   (``max(0, .)``, Coulomb clipping) and on reproducible summation for bitwise determinism.
 - ``nogil=True`` so that threads (and the parallel variants) can run kernels concurrently.
+- The parallel kernels prefer numba's OpenMP threading layer to TBB (numba's own order is TBB first, whenever a
+  libtbb is found, e.g. one that Debian's yade or ParaView packages install): measured on the strip-parallel sweep
+  with Anderson extrapolation (a 3D test problem, two threads), TBB took 1.5x OpenMP's time alone, 2.4x with two
+  such runs at once, 3x per parallel region (125 against 43 us); in the xdist test suite (two workers, an empty
+  cache) the two-thread Anderson tests took 361, 180, 103 and 61 s under TBB, at most 21 s under OpenMP, and the
+  whole suite 15 min 14 s against 10 min 15 s. ``NUMBA_THREADING_LAYER`` or ``NUMBA_THREADING_LAYER_PRIORITY`` in the
+  environment still decides.
 """
 
 import os
@@ -18,6 +25,9 @@ import os
 import numba
 
 _CACHE = os.environ.get("CDSIM_NUMBA_CACHE", "1") not in ("0", "false", "False", "no")
+
+if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
 
 def jit(*args, **kwargs):
