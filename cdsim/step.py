@@ -273,8 +273,9 @@ class Stepper:
         if self.walls_on and walls is None:
             raise ValueError("a case with walls needs the stage's WallControl")
         if solver is not None:
-            self.configure_solver(solver)
-        self.resolve_reduction()
+            self.configure_solver(solver)   # resolves the reduction for this stage's controls
+        else:
+            self.resolve_reduction()
 
     def resolve_reduction(self) -> None:
         """self.reduction (stage_reduction) and self.reduction_adaptive: whether the non-growth clause
@@ -393,12 +394,13 @@ class Stepper:
             sv, sw, s_im, s_iI, s_mu = st.v, st.w, self.inv_mass, self.inv_inertia, self.mu
         # the flow rule's bound for this step, from the warm start (before it is applied: the same numbers
         # after a resume)
-        tol = (flow_bound(self.tol, n_act, C, ke_t0, st.mass[:nm], L0, self.d_mean, V, dt) if self.flow_rule
-               else self.tol)
+        # (the flow speeds once for both the flow rule's bound and the reduction's floor: flow_bound's product)
+        speeds = (flow_speeds(n_act, C, ke_t0, st.mass[:nm], L0, self.d_mean, V, dt)
+                  if self.flow_rule or self.reduction > 0.0 else None)
+        tol = self.tol * max(speeds) if self.flow_rule else self.tol
         self.step_tolerance = tol
         res_prev = np.inf
         if self.reduction > 0.0:
-            speeds = flow_speeds(n_act, C, ke_t0, st.mass[:nm], L0, self.d_mean, V, dt)
             self.res_floor = REDUCTION_FLOOR_FLOW * max(speeds)
             # the non-growth clause (solver.non_growth) near rest only (the grains' fluctuating kinetic energy
             # within NON_GROWTH_KINETIC x the rest threshold): in a flowing packing the residual may grow with the flow
