@@ -46,7 +46,8 @@ def block_se(x: np.ndarray) -> float:
     return float(m.std(ddof=1) / np.sqrt(len(m))) if len(m) > 1 else float("nan")
 
 
-def shear(run: Path, tol: float, max_it: int, acceleration: str, strain: float, skip: float, log=print) -> dict:
+def shear(run: Path, tol: float, max_it: int, acceleration: str, strain: float, skip: float, log=print,
+          dt_scale: float = 1.0) -> dict:
     from genuine_packing import friction_of, genuine_case
 
     from cdsim import bench_speed as bs
@@ -65,10 +66,13 @@ def shear(run: Path, tol: float, max_it: int, acceleration: str, strain: float, 
                                                  f'solver.acceleration="{acceleration}"', f'output.directory="{tmp}"'])
             st, _ = load_state(run / "checkpoint.h5")
         stage = case.stages[-1]
+        dt = (stage.dt or case.simulation.dt) * dt_scale
+        if dt_scale != 1.0:   # the same shear at another time step (the stage's dt, which the Stepper reads)
+            case.stages[-1] = stage = stage.model_copy(update={"dt": dt})
         rate = abs(float(stage.control["xy"].strain_rate))
         target = float(stage.control["yy"].stress)
-        steps = int(round(strain / (rate * case.simulation.dt)))
-        first = int(round(skip / (rate * case.simulation.dt)))
+        steps = int(round(strain / (rate * dt)))
+        first = int(round(skip / (rate * dt)))
         warm = bs.clone(st)   # one step on a copy first: numba's compilation or cache load stays out of the time
         bs.make_stepper(case, warm, len(case.stages) - 1).step(warm)
         stp = bs.make_stepper(case, st, len(case.stages) - 1)
@@ -90,12 +94,22 @@ def shear(run: Path, tol: float, max_it: int, acceleration: str, strain: float, 
                 log(f"    tol {tol:g}: step {k + 1}/{steps}, {np.mean(sweeps):.0f} sweeps per step, "
                     f"{time.perf_counter() - t0:.0f} s")
         wall = time.perf_counter() - t0
-    row = {"tol": tol, "acceleration": acceleration, "steps": steps, "wall_per_strain_s": wall / strain,
+    row = {"tol": tol, "acceleration": acceleration, "dt_scale": dt_scale, "dt": dt,
+           "steps": steps, "wall_per_strain_s": wall / strain,
            "sweeps": float(np.mean(sweeps)), "capped": capped / steps}
     for key, x in obs.items():
         row[key] = float(np.mean(x))
         row[key + "_se"] = block_se(x)
     return row
+
+
+def row_spec(spec: str, acceleration: str) -> tuple[float, str, float]:
+    """(tol, acceleration, dt scale) of a --rows entry TOL[:anderson|:none][@SCALE]."""
+    head, _, scale = spec.partition("@")
+    tol, _, acc = head.partition(":")
+    if acc not in ("", "none", "anderson"):
+        raise SystemExit(f"--rows {spec}: the acceleration must be 'none' or 'anderson'")
+    return float(tol), acc or acceleration, float(scale) if scale else 1.0
 
 
 def main(argv=None) -> int:
@@ -107,16 +121,21 @@ def main(argv=None) -> int:
     ap.add_argument("--acceleration", choices=("none", "anderson"), default="none")
     ap.add_argument("--aa-tols", type=float, nargs="*", default=[], help="more rows, with the acceleration")
     ap.add_argument("--ref-acceleration", choices=("none", "anderson"), default="anderson")
+    ap.add_argument("--rows", nargs="*", default=[], metavar="TOL[:anderson][@SCALE]",
+                    help="more rows: a tolerance, optionally with the acceleration and the stage's time step scaled "
+                         "by SCALE (1e-3@0.5: the default rule at half the time step)")
     ap.add_argument("--strain", type=float, default=0.2)
     ap.add_argument("--skip", type=float, default=0.02)
     ap.add_argument("--out", type=Path, default=Path("runs/observables"))
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
-    settings = [(t, a.acceleration) for t in a.tols] + [(t, "anderson") for t in a.aa_tols]
-    for tol, acc in settings + [(a.ref_tol, a.ref_acceleration)]:
-        print(f"tolerance {tol:g} ({acc}):", flush=True)
-        rows.append(shear(a.run, tol, a.max_it, acc, a.strain, a.skip, log=lambda s: print(s, flush=True)))
+    settings = ([(t, a.acceleration, 1.0) for t in a.tols] + [(t, "anderson", 1.0) for t in a.aa_tols]
+                + [row_spec(r, a.acceleration) for r in a.rows])
+    for tol, acc, scale in settings + [(a.ref_tol, a.ref_acceleration, 1.0)]:
+        print(f"tolerance {tol:g} ({acc}, dt x {scale:g}):", flush=True)
+        rows.append(shear(a.run, tol, a.max_it, acc, a.strain, a.skip, log=lambda s: print(s, flush=True),
+                          dt_scale=scale))
         r = rows[-1]
         print(f"  {r['wall_per_strain_s']:.0f} s per unit strain, {r['sweeps']:.0f} sweeps per step "
               f"({r['capped']:.0%} at the cap); p {r['p']:.4f}, mu* {r['mu_star']:.4f}, phi {r['phi']:.5f}, "
@@ -129,7 +148,9 @@ def main(argv=None) -> int:
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         e = {k: abs(r[k] - ref[k]) for k in ("p", "mu_star", "phi", "z")}
-        name = f"{r['tol']:g}{' anderson' if r['acceleration'] == 'anderson' else ''}{' (ref)' if r is ref else ''}"
+        scale = r.get("dt_scale", 1.0)
+        name = (f"{r['tol']:g}{' anderson' if r['acceleration'] == 'anderson' else ''}"
+                f"{'' if scale == 1.0 else f', dt x {scale:g}'}{' (ref)' if r is ref else ''}")
         lines.append(f"| {name} | {r['wall_per_strain_s']:.0f} | {r['sweeps']:.0f} | {r['capped']:.0%} | "
                      f"{e['p']:.4f} ± {r['p_se']:.4f} | {e['mu_star']:.4f} ± {r['mu_star_se']:.4f} | "
                      f"{e['phi']:.5f} ± {r['phi_se']:.5f} | {e['z']:.3f} ± {r['z_se']:.3f} | {r['z']:.3f} |")

@@ -73,6 +73,8 @@ SETTINGS = {
 # present default, the change rule at 1e-3 with reduction "auto"
 SETTINGS = {name: {"reduction": 0.0, **s} for name, s in SETTINGS.items()}
 SETTINGS["default"] = {}
+# the present default with the opt-in non-growth clause (docs/solver.md, "The non-growth clause")
+SETTINGS["non-growth"] = {"non_growth": True}
 
 
 def components(dim: int) -> list[str]:
