@@ -315,7 +315,7 @@ def common_case(a, seed: int) -> dict:
         "simulation": {"dimension": 3, "seed": seed, "dt": a.cdsim_dt},
         "contact": {"friction": MU, "restitution_normal": a.en},
         "solver": {"criterion": a.cdsim_criterion, "tolerance": a.cdsim_tol, "max_iterations": a.cdsim_max_iter,
-                   "threads": 1},
+                   "acceleration": a.cdsim_acceleration, "threads": 1},
     }
 
 
@@ -512,7 +512,8 @@ def table(rows: list[dict], a) -> str:
             + ("sigma_xx = sigma_zz = P0 held by stress control" if a.lateral == "stress" else "h_xx, h_zz fixed")
             + f". One core each. YADE: FrictViscoMat, kn/(P0 <d>) = {a.kappa:g}, e_n = {a.en}, "
             f"dt = {a.dt_factor} PWaveTimeStep; time without the Python sampling. cdsim: dt = {a.cdsim_dt:g} s, "
-            f"criterion {a.cdsim_criterion}, tolerance {a.cdsim_tol:g}; time = timings.simulation_s (CPU: "
+            f"criterion {a.cdsim_criterion}, tolerance {a.cdsim_tol:g}, acceleration {a.cdsim_acceleration}; "
+            "time = timings.simulation_s (CPU: "
             "timings.simulation_cpu_s). CPU time is "
             "the process's own (YADE: time.process_time() of the shear stage, or the /proc monitor of "
             "cpu_monitor.tsv for earlier results); on a shared machine wall time also counts what other jobs take.")
@@ -586,6 +587,8 @@ def parse(argv):
     ap.add_argument("--cdsim-tol", type=float, default=1e-3, help="cdsim solver.tolerance")
     ap.add_argument("--cdsim-criterion", default="quad", help="cdsim solver.criterion (default quad)")
     ap.add_argument("--cdsim-max-iter", type=int, default=1000, help="cdsim solver.max_iterations")
+    ap.add_argument("--cdsim-acceleration", choices=("none", "anderson"), default="none",
+                    help="cdsim solver.acceleration (both stages)")
     ap.add_argument("--nice", type=int, default=0, help="run both codes under nice -n NICE")
     ap.add_argument("--timeout", type=float, default=0, help="seconds per yade / cdsim process (0: none)")
     a = ap.parse_args(argv)
